@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-from quadjax.config import ConfigError
+from quadjax.errors import ConfigError
 
 EXIT_CONFIG_ERROR = 2
 

@@ -30,6 +30,7 @@ from quadjax.closed_loop import Scenario
 from quadjax.control import ATTITUDE_DERIVATIVES, GAIN_NAMES, K_ESTIMATES, ControllerOptions, Gains, make_gains
 from quadjax.disturbances import AXES, BASE_DISTURBANCE, Disturbance, make_disturbance
 from quadjax.references import Reference, ellipse, hover, spiral
+from quadjax.errors import ConfigError
 from quadjax.simulate import SimulationOptions, Timing, make_timing
 
 CONFIG_DIR = Path(os.environ.get("QUADJAX_CONFIGS", Path(__file__).resolve().parent.parent / "configs"))
@@ -42,10 +43,6 @@ PART_KINDS = {
     "sine": ("amplitude", "frequency", "phase"),
     "noise": ("std",),
 }
-
-
-class ConfigError(ValueError):
-    """A config value is wrong; the message names the key and what is allowed."""
 
 
 # --- small typed readers ---------------------------------------------------------------------

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from quadjax.config import ConfigError
+from quadjax.errors import ConfigError
 from quadjax.simulate import SimulationOptions, Timing, simulate_rollouts
 
 MANIFEST = "manifest.json"

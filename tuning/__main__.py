@@ -4,7 +4,7 @@ import argparse
 import sys
 
 from quadjax.cli import EXIT_CONFIG_ERROR, add_tune_arguments
-from quadjax.config import ConfigError
+from quadjax.errors import ConfigError
 
 
 def main(argv=None) -> int:

@@ -34,7 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax.config import ConfigError, load_scenario, write_gains_file
+from quadjax.config import load_scenario, write_gains_file
+from quadjax.errors import ConfigError
 from quadjax.control import Gains
 from quadjax.params import PAPER_VEHICLE
 
