@@ -24,11 +24,12 @@ same N in the same process for a few steps, for comparison.
 Memory must not grow with the horizon: the N = 10,000 worker runs at two horizons, and the
 report compares their peak RSS and XLA's own memory analysis of the compiled program.
 
-Threads: by default the workers set ``PJRT_NPROC=1``, which gives XLA:CPU a one-thread pool.
-For this program of several hundred small fused loops per step, XLA's default multi-threaded
-executor spends about as much CPU time distributing the loops as running them, and the
-2 cores are better used by two devices or two processes; ``--threads all`` leaves XLA's
-default for comparison.
+Threads: "1 thread" runs set ``PJRT_NPROC=1``, which gives XLA:CPU a one-thread pool. For this
+program of a few hundred small fused loops per step, XLA's default pool of one thread per core
+spends about as much CPU time handing the loops of one device between its threads as running
+them; with two devices each thread has a device's loops to run. So the single-device and the
+two-process runs use one thread (one extra single-device run shows XLA's default), and the
+two-device runs XLA's default pool. ``--threads 1|all`` forces one setting for every run.
 
     .venv/bin/python benchmarks/bench_throughput.py                       # ~3 minutes
     .venv/bin/python benchmarks/bench_throughput.py --sizes 1000 --horizon 0.5 --no-memory-check
@@ -149,14 +150,16 @@ def collect(process) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def run_config(label, n, n_steps, devices, processes, args) -> dict:
+def run_config(label, n, n_steps, devices, processes, args, threads) -> dict:
+    threads = args.threads or threads
+    label = f"{label}, {'1 thread' if threads == '1' else 'XLA threads'}"
     if processes == 1:
-        result = collect(spawn(n, n_steps, devices, args.repeats, args.numpy_steps, args.threads))
+        result = collect(spawn(n, n_steps, devices, args.repeats, args.numpy_steps, threads))
     else:
         import tempfile
 
         with tempfile.TemporaryDirectory() as barrier:
-            procs = [spawn(n // processes, n_steps, 1, args.repeats, 0, args.threads, barrier) for _ in range(processes)]
+            procs = [spawn(n // processes, n_steps, 1, args.repeats, 0, threads, barrier) for _ in range(processes)]
             while len(list(Path(barrier).glob("ready-*"))) < processes and all(p.poll() is None for p in procs):
                 time.sleep(0.05)
             Path(barrier, "go").touch()
@@ -171,7 +174,7 @@ def run_config(label, n, n_steps, devices, processes, args) -> dict:
             diverged=sum(p["diverged"] for p in parts), numpy_rate=None,
         )
     result["label"] = label
-    print(f"  {label:>12}  N={n:>6}: {result['rate_wall'] / 1e6:6.2f} M rollout-steps/s wall, "
+    print(f"  {label:>26}  N={n:>6}: {result['rate_wall'] / 1e6:6.2f} M rollout-steps/s wall, "
           f"{result['rate_cpu'] / 1e6:6.2f} M per CPU-second, compile {result['compile_s']:.1f} s", flush=True)
     return result
 
@@ -198,7 +201,8 @@ def main(argv=None):
     parser.add_argument("--long-horizon", type=float, default=4.0, help="second horizon of the memory check, s")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per worker (best is reported)")
     parser.add_argument("--numpy-steps", type=int, default=50, help="RK4 steps of the NumPy comparison (0: skip)")
-    parser.add_argument("--threads", choices=("1", "all"), default="1", help="XLA:CPU pool: PJRT_NPROC=1, or XLA's default")
+    parser.add_argument("--threads", choices=("1", "all"), default=None,
+                        help="force the XLA:CPU pool of every run: PJRT_NPROC=1, or XLA's default (default: per run, see the docstring)")
     parser.add_argument("--no-devices", action="store_true", help="skip the 2-device and 2-process runs")
     parser.add_argument("--no-memory-check", action="store_true")
     parser.add_argument("--out", help="also write the markdown report here")
@@ -210,21 +214,23 @@ def main(argv=None):
 
     sizes = [int(s) for s in args.sizes.split(",")]
     n_steps = int(round(args.horizon / DT))
-    print(f"hover IAIBSMC float32, dt = 1e-3 s, {n_steps} RK4 steps, threads={args.threads}", flush=True)
+    print(f"hover IAIBSMC float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
     rows = []
     for n in sizes:
-        rows.append(run_config("1 device", n, n_steps, 1, 1, args))
+        rows.append(run_config("1 device", n, n_steps, 1, 1, args, "1"))
+    if args.threads is None:
+        rows.append(run_config("1 device", max(sizes), n_steps, 1, 1, args, "all"))
     if not args.no_devices:
         for n in sizes:
-            rows.append(run_config("2 devices", n, n_steps, 2, 1, args))
+            rows.append(run_config("2 devices", n, n_steps, 2, 1, args, "all"))
         for n in sizes:
-            rows.append(run_config("2 processes", n, n_steps, 1, 2, args))
+            rows.append(run_config("2 processes", n, n_steps, 1, 2, args, "1"))
     memory = []
     if not args.no_memory_check:
         n = max(sizes)
         long_steps = int(round(args.long_horizon / DT))
         for steps in (n_steps, long_steps):
-            r = collect(spawn(n, steps, 1, 1, 0, args.threads))
+            r = collect(spawn(n, steps, 1, 1, 0, args.threads or "1"))
             memory.append(r)
             print(f"  memory: N={n} {steps} steps: peak RSS {r['peak_rss_mib']:.0f} MiB, XLA {r['xla_bytes'] / 2**20:.1f} MiB", flush=True)
 
@@ -234,7 +240,7 @@ def main(argv=None):
         f"# Throughput, {datetime.date.today()}",
         "",
         f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
-        f"Python {platform.python_version()}, jax {jax.__version__}; threads={args.threads}. "
+        f"Python {platform.python_version()}, jax {jax.__version__}. "
         f"Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
         "",
         table(rows),

@@ -7,10 +7,11 @@ recomputes them inside every fused loop that reads them. The RK4 step of one rol
 about 50 of them. In float32 the functions below reduce the argument to [-pi/2, pi/2] by a
 three-part Cody-Waite reduction and evaluate short polynomials (sin, cos: fitted here; arcsin:
 Cephes ``asinf``), accurate to about 2e-7 absolute (a unit or two in the last place of 1,
-float32 rounding level) for |x| < 5e4 rad; they compile to a few fused multiply-adds that
+float32 rounding level) for |x| < 2e4 rad; they compile to a few fused multiply-adds that
 vectorise over the batch. In float64 (or any other
 dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin`` themselves, so x64 runs keep full
-double precision.
+double precision. ``sincos`` marks its results ``stored`` (computed once per fused program
+rather than once per reader). The measurements behind all this are in benchmarks/README.md.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 _f32 = np.float32
-# pi split into three parts whose products with the half-turn index stay exact for |j| < 2^15.
+# pi split into three parts whose products with the half-turn index j stay exact for |j| < 2^13.
 _PI_1, _PI_2, _PI_3 = _f32(3.140625), _f32(9.67502593994140625e-4), _f32(1.50995799097837543e-7)
 # Near-minimax polynomials on [-pi/2, pi/2] (fitted for this module; abs error < 1.6e-7 in float32):
 # sin r = r + r z (S3 + z (S5 + z (S7 + z S9))), cos r = 1 - z/2 + z^2 (C4 + z (C6 + z (C8 + z C10))), z = r^2.

@@ -53,7 +53,7 @@ def _simulate(args) -> int:
     add_axis = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
     metrics, traj = simulate_batch(
         add_axis(experiment.gains), add_axis(experiment.scenario.scenario), jnp.asarray([experiment.seed]),
-        PAPER_VEHICLE, PAPER_VEHICLE, experiment.timing, experiment.options,
+        experiment.vehicle, PAPER_VEHICLE, experiment.timing, experiment.options,
     )
     out = Path(args.out) if args.out else experiment.output_dir
     out.mkdir(parents=True, exist_ok=True)

@@ -29,6 +29,8 @@ import jax.numpy as jnp
 from quadjax.closed_loop import Scenario
 from quadjax.control import ATTITUDE_DERIVATIVES, GAIN_NAMES, K_ESTIMATES, ControllerOptions, Gains, make_gains
 from quadjax.disturbances import AXES, BASE_DISTURBANCE, Disturbance, make_disturbance
+from quadjax.effects import EffectOptions
+from quadjax.params import PAPER_VEHICLE, Vehicle
 from quadjax.references import Reference, ellipse, hover, spiral
 from quadjax.errors import ConfigError
 from quadjax.simulate import SimulationOptions, Timing, make_timing
@@ -326,11 +328,9 @@ OPTION_KEYS = (
 
 
 def parse_controller_options(table: dict, where: str = "options") -> ControllerOptions:
+    """The controller's options of an ``[options]`` table (its rotor keys: ``parse_rotor_limits``)."""
     check_keys(table, OPTION_KEYS, where)
-    speed_min = read_number(table, "rotor_speed_min", where, 0.0, nonnegative=True)
-    speed_max = read_number(table, "rotor_speed_max", where, 3000.0, positive=True)
-    if speed_min >= speed_max:
-        raise ConfigError(f"{where}.rotor_speed_min ({speed_min}) must be < {where}.rotor_speed_max ({speed_max})")
+    parse_rotor_limits(table, where)  # checked here too, so that a bad value is refused whoever reads the table
     tilt = read_number(table, "tilt_limit_deg", where, 90.0, positive=True)
     if tilt > 90.0:
         raise ConfigError(f"{where}.tilt_limit_deg must be in (0, 90], got {tilt}")
@@ -340,10 +340,22 @@ def parse_controller_options(table: dict, where: str = "options") -> ControllerO
         filter_frequency=read_number(table, "filter_frequency", where, 200.0, positive=True),
         filter_damping=read_number(table, "filter_damping", where, 0.9, positive=True),
         tilt_limit=math.radians(tilt),
-        rotor_limits=read_bool(table, "rotor_limits", where, False),
-        rotor_speed_min=speed_min,
-        rotor_speed_max=speed_max,
     )
+
+
+def parse_rotor_limits(table: dict, where: str = "options") -> tuple[float, float] | None:
+    """(rotor_speed_min, rotor_speed_max) in rad/s when ``rotor_limits`` is on, else None."""
+    check_keys(table, OPTION_KEYS, where)
+    speed_min = read_number(table, "rotor_speed_min", where, 0.0, nonnegative=True)
+    speed_max = read_number(table, "rotor_speed_max", where, 3000.0, positive=True)
+    if speed_min >= speed_max:
+        raise ConfigError(f"{where}.rotor_speed_min ({speed_min}) must be < {where}.rotor_speed_max ({speed_max})")
+    return (speed_min, speed_max) if read_bool(table, "rotor_limits", where, False) else None
+
+
+def vehicle_with_limits(limits: tuple[float, float] | None, vehicle: Vehicle = PAPER_VEHICLE) -> Vehicle:
+    """The simulated vehicle: ``vehicle`` with the rotor limits, when there are any."""
+    return vehicle if limits is None else vehicle.with_rotor_limits(*limits)
 
 
 MAX_STEPS = 2**31 - 1  # the scan's step counter is int32
@@ -409,6 +421,7 @@ class Experiment:
     timing: Timing
     options: SimulationOptions
     output_dir: Path
+    vehicle: Vehicle = PAPER_VEHICLE  # the simulated vehicle, with its rotor limits
 
 
 SIMULATE_KEYS = ("controller", "scenario", "seed", "integration", "options", "metrics", "output")
@@ -456,6 +469,7 @@ def parse_simulate(table: dict, base_dir: Path = Path(".")) -> Experiment:
     if save_every and n_steps % save_every:
         raise ConfigError(f"integration.save_every ({save_every}) must divide the number of steps ({n_steps})")
     windows, step_axis = parse_metrics(table.get("metrics", {}), spec.metrics, horizon, dt=dt)
+    limits = parse_rotor_limits(table.get("options", {}))
     out = check_keys(table.get("output", {}), ("dir",), "output")
     out_dir = out.get("dir", "out/simulate")
     if not isinstance(out_dir, str):
@@ -469,8 +483,10 @@ def parse_simulate(table: dict, base_dir: Path = Path(".")) -> Experiment:
         options=SimulationOptions(
             n_steps=n_steps, save_every=save_every, step_axis=step_axis,
             controller=parse_controller_options(table.get("options", {})),
+            effects=EffectOptions(rotors=limits is not None),
         ),
         output_dir=Path(out_dir),
+        vehicle=vehicle_with_limits(limits),
     )
 
 

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from quadjax import _trig
-from quadjax.dynamics import PlantState, apply_rotor_limits, tilt_cosine
+from quadjax.dynamics import PlantState, tilt_cosine
 from quadjax.params import Vehicle
 from quadjax.references import ReferenceSample
 
@@ -75,9 +75,9 @@ class ControllerOptions:
     filter_frequency: omega_n of the command filter, rad/s.
     filter_damping: zeta of the command filter.
     tilt_limit: bound on the desired roll and pitch, rad (pi/2: no bound beyond asin's range).
-    rotor_limits: saturate each rotor speed to [rotor_speed_min, rotor_speed_max] (eq. 2);
-        off for the paper's reproduction.
-    rotor_speed_min, rotor_speed_max: rad/s.
+
+    The controller only knows what it commands: rotor-speed limits are a property of the
+    simulated vehicle (``Vehicle.rotor_speed_min/max``), applied by the plant's rotor chain.
     """
 
     k_estimate: str = "measured"
@@ -85,9 +85,6 @@ class ControllerOptions:
     filter_frequency: float = 200.0
     filter_damping: float = 0.9
     tilt_limit: float = math.pi / 2
-    rotor_limits: bool = False
-    rotor_speed_min: float = 0.0
-    rotor_speed_max: float = 3000.0
 
     def __post_init__(self):
         if self.k_estimate not in K_ESTIMATES:
@@ -99,8 +96,6 @@ class ControllerOptions:
         for name in ("filter_frequency", "filter_damping", "tilt_limit"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if not 0 <= self.rotor_speed_min < self.rotor_speed_max:
-            raise ValueError("rotor speeds must satisfy 0 <= rotor_speed_min < rotor_speed_max")
 
 
 class ControllerState(NamedTuple):
@@ -118,7 +113,7 @@ class ControllerState(NamedTuple):
 class ControlOutput(NamedTuple):
     """What the controller computes at one instant."""
 
-    inputs: jnp.ndarray  # (4,) U_1..U_4 applied to the plant (after rotor limits, if on)
+    inputs: jnp.ndarray  # (4,) U_1..U_4 the controller commands
     state_derivative: ControllerState
     surface: jnp.ndarray  # (6,) s = z_{i+1}
     desired_attitude: jnp.ndarray  # (2,) phi_d, theta_d before the filter, rad
@@ -238,8 +233,6 @@ def control(
     torques = [(attitude_axes[j][2] - coupling[j] * rate_products[j]) / input_gain[j] for j in range(3)]
 
     inputs = jnp.stack([thrust, *torques])
-    if options.rotor_limits:
-        inputs = apply_rotor_limits(model, inputs, options.rotor_speed_min, options.rotor_speed_max)
 
     # Controller integrators, eqs. (8), (15), (24), (29).
     error = [z for z, _, _ in position_axes + attitude_axes]

@@ -93,7 +93,8 @@ def rotor_speeds_squared(vehicle: Vehicle, inputs: jnp.ndarray) -> jnp.ndarray:
     """Invert eq. (2): the squared rotor speeds Omega_1^2..Omega_4^2 (rad^2/s^2) that give U_1..U_4.
 
     The result can be negative when the inputs ask for more than the rotors can give
-    without reversing; the paper's model has no such limit (see ``apply_rotor_limits``).
+    without reversing; the paper's model has no such limit (the rotor chain of ``quadjax.effects``
+    clips them to the vehicle's limits).
     """
     u1 = inputs[0] / vehicle.thrust_coefficient
     u2 = inputs[1] / vehicle.thrust_coefficient
@@ -109,12 +110,3 @@ def inputs_from_rotor_speeds_squared(vehicle: Vehicle, speeds_squared: jnp.ndarr
     w1, w2, w3, w4 = speeds_squared[0], speeds_squared[1], speeds_squared[2], speeds_squared[3]
     kt, kd = vehicle.thrust_coefficient, vehicle.drag_coefficient
     return jnp.stack([kt * (w1 + w2 + w3 + w4), kt * (w4 - w2), kt * (w1 - w3), kd * (w1 + w3 - w2 - w4)])
-
-
-def apply_rotor_limits(
-    vehicle: Vehicle, inputs: jnp.ndarray, speed_min: jnp.ndarray, speed_max: jnp.ndarray
-) -> jnp.ndarray:
-    """Saturate each rotor's speed to [speed_min, speed_max] (rad/s) and return the inputs they give."""
-    squared = rotor_speeds_squared(vehicle, inputs)
-    clipped = jnp.clip(squared, speed_min**2, speed_max**2)
-    return inputs_from_rotor_speeds_squared(vehicle, clipped)

@@ -1,10 +1,10 @@
-"""What the paper's model leaves out, for robustness studies: wind, rotors, motors, sensors.
+"""Plant-side models beyond the paper's: wind, the rotor chain with its limits and faults, sensors.
 
 Two objects, like the rest of the simulator (STYLE.md): a static ``EffectOptions`` that says which
 effects are compiled in (all off by default, so the nominal program is unchanged), and a traced
 per-rollout ``Effects`` pytree with their parameters (a Monte Carlo batch holds one per trial).
-
-With an effect compiled in, the closed loop of ``closed_loop.closed_loop_derivative`` becomes
+``closed_loop.closed_loop_derivative`` is the one vector field; with an effect compiled in it uses
+the models of this module:
 
     wind      v_air = v_mean + R(heading) sigma * H(s) w      Dryden filters, ``quadjax.wind``
               a_wind = c_drag (v_air - v) / m                 a force F = c_drag (v_air - v) on x, y, z
@@ -13,14 +13,16 @@ With an effect compiled in, the closed loop of ``closed_loop.closed_loop_derivat
               step; with d = 0 and n = 0 the offset is exactly zero, so it sees the true state bit
               for bit, and at every step start it sees exactly the delayed, noisy sample
     rotors    U_cmd -> Omega^2 = eq. (2) inverted with the controller's model (the mixer)
-              -> clip to [Omega_min^2, Omega_max^2] -> first-order motor lag on Omega
+              -> clip to the vehicle's [Omega_min^2, Omega_max^2] (``Vehicle.rotor_speed_min/max``)
+              -> first-order motor lag on Omega
               -> rotor i gives eta_i k_t Omega_i^2 (eta_i = 1 - loss after the fault time)
               -> U_applied = eq. (2) with the true vehicle's k_t, k_d
 
 The rotor chain is applied as a correction, U_applied = U_cmd + [eq2(vehicle, eta Omega_act^2) -
 eq2(model, Omega_cmd^2)]: equal in exact arithmetic, and exactly U_cmd when the vehicle is the
 model, no limit is hit, there is no lag and eta = 1 (so 0 % efficiency loss changes nothing, to
-the bit). Without the rotor chain, the plant takes U directly and k_t, k_d do not enter it.
+the bit). Without the rotor chain, the plant takes U directly and k_t, k_d and the rotor limits
+do not enter it. Rotor limits are a property of the simulated vehicle and act only here.
 
 Wind noise and sensor noise are sample-and-hold white noise drawn from the rollout's key
 (``fold_in`` of the hold interval's index, like the disturbance noise): pure functions of (key,
@@ -36,9 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import wind
-from quadjax.control import control
-from quadjax.references import reference_at
-from quadjax.dynamics import PlantState, inputs_from_rotor_speeds_squared, plant_derivative, rotor_speeds_squared
+from quadjax.dynamics import PlantState, inputs_from_rotor_speeds_squared, rotor_speeds_squared
 
 _STREAM = 0x0E44EC75  # separates the effects' noise streams from the disturbance noise of the same key
 
@@ -48,7 +48,8 @@ class EffectOptions:
     """Which effects are compiled in (static: a change recompiles). All off: the paper's model.
 
     wind: Dryden turbulence and mean wind acting through drag (adds five filter states).
-    rotors: the rotor-level chain of eq. (2): mixer, speed limits, per-rotor efficiency, true k_t, k_d.
+    rotors: the rotor-level chain of eq. (2): mixer, the vehicle's speed limits, per-rotor
+        efficiency, true k_t, k_d.
     motor_lag: first-order motor lag (adds four rotor-speed states; implies ``rotors``).
     sensors: sensor noise and measurement delay on what the controller sees.
     max_delay: the largest measurement delay any rollout may use, steps (the ring buffer holds
@@ -95,8 +96,6 @@ class Effects(NamedTuple):
     wind_time: jnp.ndarray  # (3,) filter time constants T = L / V, s
     wind_heading: jnp.ndarray  # () direction the mean wind blows toward, rad from +x toward +y
     drag: jnp.ndarray  # () linear drag coefficient c_drag, N s/m
-    speed_squared_min: jnp.ndarray  # () lower limit on Omega_i^2, rad^2/s^2 (-inf: none)
-    speed_squared_max: jnp.ndarray  # () upper limit on Omega_i^2, rad^2/s^2 (+inf: none)
     motor_time_constant: jnp.ndarray  # () tau of the motor lag, s (0: no lag)
     rotor_efficiency: jnp.ndarray  # (4,) eta_i after the fault, 1 = healthy
     fault_time: jnp.ndarray  # () time the efficiencies take effect, s
@@ -110,7 +109,6 @@ def no_effects() -> Effects:
     zero = jnp.zeros((), f)
     return Effects(
         wind_mean=jnp.zeros(3, f), wind_sigma=jnp.zeros(3, f), wind_time=jnp.ones(3, f), wind_heading=zero, drag=zero,
-        speed_squared_min=jnp.asarray(-jnp.inf, f), speed_squared_max=jnp.asarray(jnp.inf, f),
         motor_time_constant=zero, rotor_efficiency=jnp.ones(4, f), fault_time=zero, sensor_std=jnp.zeros(12, f),
         delay=jnp.zeros((), jnp.int32),
     )
@@ -121,15 +119,6 @@ class EffectState(NamedTuple):
 
     wind: jnp.ndarray | None  # (5,) unit-intensity Dryden filter states
     rotor_speed: jnp.ndarray | None  # (4,) Omega_1..Omega_4, rad/s
-
-
-class State(NamedTuple):
-    """``closed_loop.ClosedLoopState`` with the effects' states: what RK4 integrates when effects
-    are compiled in (the simulator reads ``plant`` and ``controller`` alike from both)."""
-
-    plant: PlantState
-    controller: object  # control.ControllerState
-    effects: EffectState
 
 
 class Held(NamedTuple):
@@ -207,10 +196,11 @@ def wind_acceleration(effects: Effects, filter_state: jnp.ndarray, vehicle, velo
     return effects.drag / vehicle.mass * (air - velocity[:3])
 
 
-def commanded_rotor_speed(effects: Effects, model, inputs: jnp.ndarray):
-    """(Omega_cmd^2 from the mixer, the same clipped to the speed limits), each (4,)."""
+def commanded_rotor_speed(vehicle, model, inputs: jnp.ndarray):
+    """(Omega_cmd^2 from the mixer, the same clipped to the vehicle's speed limits), each (4,)."""
     squared = rotor_speeds_squared(model, inputs)
-    return squared, jnp.clip(squared, effects.speed_squared_min, effects.speed_squared_max)
+    low, high = vehicle.rotor_speed_squared_bounds()
+    return squared, jnp.clip(squared, low, high)
 
 
 def measured_plant(plant: PlantState, held: Held) -> PlantState:
@@ -225,7 +215,7 @@ def rotor_outputs(effects: Effects, options: EffectOptions, vehicle, model, comm
     # One materialised copy of the command: XLA may otherwise recompute it inside each consumer,
     # each time with its own multiply-add contractions, and the correction below would not cancel.
     commanded = jax.lax.optimization_barrier(commanded)
-    squared, clipped = commanded_rotor_speed(effects, model, commanded)
+    squared, clipped = commanded_rotor_speed(vehicle, model, commanded)
     rate = None
     actual = clipped
     if options.motor_lag:
@@ -242,23 +232,15 @@ def rotor_outputs(effects: Effects, options: EffectOptions, vehicle, model, comm
     return commanded + (delivered - asked), rate
 
 
-def init_state(effects: Effects, options: EffectOptions, key: jax.Array, model, first_inputs: jnp.ndarray, dtype) -> EffectState:
+def init_state(effects: Effects, options: EffectOptions, key: jax.Array, vehicle, model, first_inputs: jnp.ndarray, dtype) -> EffectState:
     """Effect states at t = 0 (``key``: the rollout's key): Dryden filters drawn from their
     stationary distribution (so the gust is stationary from the start), motors at the speeds of
     the first command (like the command filter, NOTES.md section 4: no start-up spike)."""
     wind_state = wind.stationary_state(jax.random.fold_in(key, _STREAM + 1), effects.wind_time, dtype) if options.wind else None
     rotor = None
     if options.motor_lag:
-        rotor = jnp.sqrt(jnp.maximum(commanded_rotor_speed(effects, model, first_inputs)[1], 0.0)).astype(dtype)
+        rotor = jnp.sqrt(jnp.maximum(commanded_rotor_speed(vehicle, model, first_inputs)[1], 0.0)).astype(dtype)
     return EffectState(wind_state, rotor)
-
-
-def initial_state(state, effects: Effects, options: EffectOptions, key: jax.Array, model, gains, controller_options, reference) -> State:
-    """The closed loop's initial ``ClosedLoopState`` with the effects' states added (a ``State``)."""
-    dtype = state.plant.position.dtype
-    first = control(model, gains, controller_options, state.plant, state.controller, reference_at(reference, jnp.zeros((), dtype)),
-                    jnp.zeros(6, dtype)).inputs
-    return State(state.plant, state.controller, init_state(effects, options, key, model, first, dtype))
 
 
 def draw_noise(key: jax.Array, step, dt, options: EffectOptions):
@@ -266,24 +248,3 @@ def draw_noise(key: jax.Array, step, dt, options: EffectOptions):
     key = effects_key(key)
     return (wind_noise(key, step, dt, options.wind_hold) if options.wind else None,
             sensor_noise(key, step, dt, options.sensor_hold) if options.sensors else None)
-
-
-def closed_loop_derivative(vehicle, model, gains, controller_options, reference, effects: Effects, options: EffectOptions,
-                           held: Held, t, state, disturbance):
-    """``closed_loop.closed_loop_derivative`` with the effects: same signature plus (effects,
-    options, held), same return (derivative, (control output with the applied inputs, reference
-    sample)). ``state`` is a ``State``."""
-    sample = reference_at(reference, t)
-    total = disturbance
-    if options.wind:
-        accel = wind_acceleration(effects, state.effects.wind, vehicle, state.plant.velocity)
-        total = disturbance + jnp.concatenate([accel, jnp.zeros(3, accel.dtype)])
-    out = control(model, gains, controller_options, measured_plant(state.plant, held), state.controller, sample, total)
-    applied, rotor_rate = out.inputs, None
-    if options.rotor_chain:
-        speed = state.effects.rotor_speed if options.motor_lag else None
-        applied, rotor_rate = rotor_outputs(effects, options, vehicle, model, out.inputs, speed, held)
-    plant_rate = plant_derivative(vehicle, state.plant, applied, total)
-    wind_rate = wind.filter_derivative(state.effects.wind, held.wind_noise, effects.wind_time) if options.wind else None
-    rate = State(plant_rate, out.state_derivative, EffectState(wind_rate, rotor_rate))
-    return rate, (out._replace(inputs=applied), sample)

@@ -54,31 +54,36 @@ def rk4_step(vector_field: Callable, t, y, dt):
     vector_field(t, y) returns (dy/dt, aux); the aux of the first stage (at t, y) is returned
     with the new state, so outputs computed at the start of the step cost nothing extra.
 
-    The same arithmetic in the same order as the four stages written out, arranged for XLA:
-    the state and each stage's slope k_i are packed into one flat array (a leaf of a batched
-    state is one contiguous row of it), and stages 2-4 run as a ``lax.scan`` over the tableau
-    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment += 6 b_i k_i). The scan makes each k_i
-    a stored loop value, so XLA cannot inline one stage's whole expression into the next; the
-    packing makes the loop carry two arrays instead of two per leaf; the vector field is traced
-    twice instead of four times.
+    The same arithmetic in the same order as the four stages written out, arranged for XLA
+    (see benchmarks/README.md): stages 2-4 run as a ``lax.scan`` over the tableau
+    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment += 6 b_i k_i), which makes each stage's
+    input a stored loop value, so XLA cannot inline one stage's whole expression into every
+    fused loop of the next; the state, the slopes and the increment are packed (``packing``)
+    into a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each; the
+    vector field is traced twice instead of four times.
     """
     pack, unpack = packing(y)
     y0 = pack(y)
-    half = 0.5 * dt
     k1, aux = vector_field(t, y)
     k1 = pack(k1)
+    dtype = jnp.result_type(dt, float)
 
-    def midpoint_stage(carry, _):
-        # Stages 2 and 3: the same time t + dt/2 and weight 2, so whatever the vector field
-        # computes from the time alone (the reference) is the same in both iterations, and XLA
-        # computes it once, before the loop.
-        k, increment = carry
-        k_next = pack(vector_field(t + half, unpack(_axpy(half, k, y0)))[0])
-        return (k_next, jax.tree_util.tree_map(lambda s, kn: s + 2.0 * kn, increment, k_next)), None
+    def stage(carry, following):
+        # The stage's node and weight arrive in the carry, not as the scan's input: XLA reads a
+        # carried scalar as a plain invariant of each fused loop, whereas indexing the tableau
+        # inside the loops keeps LLVM from vectorising them. The carry holds the stage's input
+        # state itself, so each fused loop of the vector field reads one stored row per state
+        # component instead of recomputing y + c dt k from two.
+        y_stage, increment, node, weight = carry
+        next_node, next_weight = following
+        k = pack(vector_field(t + node * dt, unpack(y_stage))[0])
+        increment = jax.tree_util.tree_map(lambda s, ki: s + weight * ki, increment, k)
+        return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight), None
 
-    (k3, increment), _ = jax.lax.scan(midpoint_stage, (k1, k1), None, length=2)
-    k4 = pack(vector_field(t + dt, unpack(_axpy(dt, k3, y0)))[0])
-    increment = jax.tree_util.tree_map(lambda s, kn: s + kn, increment, k4)
+    nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
+    following = (jnp.append(nodes[1:], 0.0), jnp.append(weights[1:], 0.0))
+    y2 = _axpy(nodes[0] * dt, k1, y0)
+    (_, increment, _, _), _ = jax.lax.scan(stage, (y2, k1, nodes[0], weights[0]), following)
     return unpack(_axpy(dt / 6.0, increment, y0)), aux
 
 

@@ -1,9 +1,13 @@
 """Metrics accumulated inside the scan carry, as (init, update, finalize) triples.
 
 A 40 s rollout at dt = 1e-3 s has 40,000 steps; no metric here stores them. Each accumulator
-sees one ``Sample`` per step, the state after step k at t_k = k dt (k = 1..n_steps), and keeps a
-few numbers. Windows are half-open in sample index, [round(t0/dt), round(t1/dt)): the paper's
-MSE window (20, 30) s at dt = 1e-3 s averages exactly 10,000 samples.
+sees one ``Sample`` per step k = 0..n_steps-1: the state at the step's start, t_k = k dt, and the
+inputs computed from it (held over the step by RK4's first stage), and keeps a few numbers.
+Windows are half-open in sample index, [round(t0/dt), round(t1/dt)): the paper's MSE window
+(20, 30) s at dt = 1e-3 s averages exactly 10,000 samples. A rollout chooses its set of metrics
+with ``SimulationOptions.metrics`` (``ReportMetrics``, below, by default; the tuning loss is
+another set, ``tuning.loss.LossTerms``): any hashable object whose ``accumulator(step_axis)``
+gives an ``Accumulator``.
 
 Definitions (the paper defines none but the MSE, NOTES.md section 5):
 
@@ -22,6 +26,7 @@ Definitions (the paper defines none but the MSE, NOTES.md section 5):
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable, NamedTuple
 
 import jax.numpy as jnp
@@ -39,14 +44,16 @@ class MetricWindows(NamedTuple):
 
 
 class Sample(NamedTuple):
-    """What a metric sees after step k."""
+    """What a metric sees of step k (what no metric reads is never computed: XLA drops it)."""
 
     index: jnp.ndarray  # k, int
     time: jnp.ndarray  # t_k = k dt, s
     error: jnp.ndarray  # (3,) position error p - p_d at t_k, m
-    inputs: jnp.ndarray  # (4,) U_1..U_4 applied over the step
-    rotor_speed_squared: jnp.ndarray  # max_i Omega_i^2 over the step, rad^2/s^2
+    inputs: jnp.ndarray  # (4,) U_1..U_4 applied over the step (after the rotor chain, if on)
+    rotor_speed_squared: jnp.ndarray  # max_i Omega_i^2 of the applied inputs (eq. 2, true vehicle), rad^2/s^2
     tilt_cosine: jnp.ndarray  # cos(phi) cos(theta) at t_k
+    commanded_speed_squared: jnp.ndarray  # (4,) Omega_i^2 the command asks for (eq. 2 inverted with the model)
+    hover_speed_squared: jnp.ndarray  # Omega_h^2 = m g / (4 k_t) of the model, rad^2/s^2
 
 
 class Accumulator(NamedTuple):
@@ -202,6 +209,14 @@ def chain(*accumulators: Accumulator) -> Accumulator:
 def default_metrics(step_axis: int = 0) -> Accumulator:
     """Every metric listed in the module docstring."""
     return chain(mean_square_error(), max_abs_error(), step_response(step_axis), steady_state_error(), peaks())
+
+
+@dataclasses.dataclass(frozen=True)
+class ReportMetrics:
+    """The metrics of the module docstring, ``METRIC_NAMES``: what simulate, sweeps and studies report."""
+
+    def accumulator(self, step_axis: int) -> Accumulator:
+        return default_metrics(step_axis)
 
 
 METRIC_NAMES = (

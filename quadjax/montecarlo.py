@@ -51,7 +51,7 @@ from quadjax import __version__, wind
 from quadjax.closed_loop import Scenario
 from quadjax.config import (
     COLUMNS, CONTROLLERS, PART_KINDS, ConfigError, check_keys, default_save_every, gains_to_table, load_preset, load_scenario, load_toml,
-    n_steps_for, parse_controller_options, parse_metrics, read_bool, read_choice, read_int, read_number, scenario_names,
+    n_steps_for, parse_controller_options, parse_metrics, parse_rotor_limits, read_bool, read_choice, read_int, read_number, scenario_names,
 )
 from quadjax.disturbances import AXES, Disturbance
 from quadjax.effects import EffectOptions, Effects
@@ -501,6 +501,8 @@ def parse_study(table: dict, base_dir: Path = Path(".")) -> Study:
     n_steps = n_steps_for(horizon, dt)
     windows, step_axis = parse_metrics(table.get("metrics", {}), spec.metrics, horizon, dt=dt)
     controller_options = parse_controller_options(table.get("options", {}))
+    if parse_rotor_limits(table.get("options", {})) is not None:
+        raise ConfigError("options.rotor_limits: a study limits the rotors in [actuators] (saturation, rotor_speed_min, rotor_speed_max)")
 
     spreads, initial = _parse_uncertainty(table.get("uncertainty", {}))
     parts = _parse_parts(table.get("disturbance", []))
@@ -605,7 +607,7 @@ def _level(study: Study, value: float, scen: Scenario) -> dict:
             vehicle[name] = nominal * spreads[name].factor(seed, f"vehicle.{name}", T)
         else:
             vehicle[name] = np.full(T, nominal)
-        if name != "gravity":
+        if name in UNCERTAIN:  # the physical parameters (not gravity, not the rotor limits)
             columns[name] = vehicle[name]
 
     # Initial state: the scenario's plus an absolute offset per axis.
@@ -659,9 +661,9 @@ def _level(study: Study, value: float, scen: Scenario) -> dict:
         columns["delay_steps"] = eff["delay"]
     if study.actuators is not None:
         a = study.actuators
-        if a.saturation:
-            eff["speed_squared_min"] = np.full(T, a.speed_min**2)
-            eff["speed_squared_max"] = np.full(T, a.speed_max**2)
+        if a.saturation:  # the rotor limits are the simulated vehicle's
+            vehicle["rotor_speed_min"] = np.full(T, a.speed_min)
+            vehicle["rotor_speed_max"] = np.full(T, a.speed_max)
         eff["motor_time_constant"] = np.full(T, a.motor_time_constant)
         loss = np.full(T, value) if study.intensity == "efficiency_loss" else a.efficiency_loss.sample(seed, "actuators.efficiency_loss", T)
         eff["rotor_efficiency"][:, a.fault_rotor] = 1.0 - loss
@@ -674,7 +676,7 @@ def _level(study: Study, value: float, scen: Scenario) -> dict:
 
 _NEUTRAL = {  # NumPy twin of ``effects.no_effects`` (no JAX op at parse or draw time)
     "wind_mean": np.zeros(3), "wind_sigma": np.zeros(3), "wind_time": np.ones(3), "wind_heading": np.zeros(()),
-    "drag": np.zeros(()), "speed_squared_min": np.asarray(-np.inf), "speed_squared_max": np.asarray(np.inf),
+    "drag": np.zeros(()),
     "motor_time_constant": np.zeros(()), "rotor_efficiency": np.ones(4), "fault_time": np.zeros(()),
     "sensor_std": np.zeros(12), "delay": np.zeros((), np.int32),
 }

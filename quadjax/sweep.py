@@ -30,10 +30,11 @@ import numpy as np
 from quadjax import __version__
 from quadjax.config import (
     COLUMNS, CONTROLLERS, ConfigError, check_keys, gains_to_table, load_preset, load_scenario, load_toml,
-    n_steps_for, parse_controller_options, parse_metrics, read_choice, read_int, read_number, scenario_names, write_gains_file,
+    n_steps_for, parse_controller_options, parse_metrics, parse_rotor_limits, vehicle_with_limits, read_choice, read_int, read_number, scenario_names, write_gains_file,
 )
 from quadjax.control import GAIN_NAMES, Gains
 from quadjax.disturbances import AXES
+from quadjax.effects import EffectOptions
 from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, atomic_write_text, run_job
 from quadjax.metrics import METRIC_NAMES
 from quadjax.params import PAPER_VEHICLE
@@ -81,6 +82,7 @@ class Sweep:
     objective: tuple  # (metric, statistic)
     heatmap: tuple  # two labels of varied gains, or ()
     identity: dict
+    vehicle: object = PAPER_VEHICLE  # the simulated vehicle, with its rotor limits (the model is Table I)
 
     @property
     def n_rollouts(self) -> int:
@@ -239,11 +241,14 @@ def parse_sweep(table: dict) -> Sweep:
         raise ConfigError(f"plots.heatmap must be two of the varied gains ({', '.join(labels)}); got {heatmap!r}")
     output = check_keys(table.get("output", {}), ("format",), "output")
     read_choice(output, "format", "output", ("csv",), "csv")
+    limits = parse_rotor_limits(table.get("options", {}))
     return Sweep(
         controllers=tuple(controllers), column=column, scenarios=tuple(scenarios), seeds=seeds, keep=tuple(keep),
         varied=varied, points=points, method=method,
         timing=make_timing(dt, **windows, horizon=horizon),
-        options=SimulationOptions(n_steps=n_steps, step_axis=step_axis, controller=parse_controller_options(table.get("options", {}))),
+        options=SimulationOptions(n_steps=n_steps, step_axis=step_axis, controller=parse_controller_options(table.get("options", {})),
+                                  effects=EffectOptions(rotors=limits is not None)),
+        vehicle=vehicle_with_limits(limits),
         memory_budget_mb=budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
         identity={"config": {k: v for k, v in table.items() if k != "memory"}, "quadjax": __version__,
                   # what the names stand for, so that an edited preset or scenario file makes a different job
@@ -290,14 +295,15 @@ def build_job(sweep: Sweep) -> Job:
     scenarios = [load_scenario(s).scenario for s in sweep.scenarios]
     stacked = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *scenarios)
     seeds = np.asarray(sweep.seeds)
-    vehicle = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype=float), PAPER_VEHICLE)
+    as_arrays = lambda v: jax.tree_util.tree_map(lambda x: np.asarray(x, dtype=float), v)
+    vehicle, model = as_arrays(sweep.vehicle), as_arrays(PAPER_VEHICLE)
 
     def make_inputs(indices):
         c, s, p, k = rollout_labels(sweep, indices)
         n = len(indices)
         scen = jax.tree_util.tree_map(lambda x: jnp.asarray(x[s], dtype=float), stacked)
-        vehicles = jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), vehicle)
-        return _unflatten_gains(gains[c, p]), scen, jnp.asarray(seeds[k]), vehicles, vehicles
+        full = lambda v: jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), v)
+        return _unflatten_gains(gains[c, p]), scen, jnp.asarray(seeds[k]), full(vehicle), full(model)
 
     return Job(sweep.n_rollouts, make_inputs, sweep.timing, sweep.options, sweep.keep, sweep.identity)
 

@@ -9,12 +9,12 @@ import numpy as np
 import quadjax as q
 from quadjax.dynamics import (
     PlantState,
-    apply_rotor_limits,
     inputs_from_rotor_speeds_squared,
     plant_acceleration,
     plant_derivative,
     rotor_speeds_squared,
 )
+from quadjax import effects as fx
 from quadjax.integrate import rk4_step
 
 V = q.PAPER_VEHICLE
@@ -67,7 +67,16 @@ def test_hover_rotor_speeds_are_equal(x64):
     assert 1500 < expected < 1600  # about 1565 rad/s for Table I
 
 
-def test_apply_rotor_limits_clips_each_rotor(x64):
+def apply_rotor_limits(vehicle, inputs, low, high):
+    """The inputs the rotor chain delivers for a command, on ``vehicle`` with its rotors limited to [low, high]."""
+    healthy = fx.Held(None, None, jnp.ones(4))
+    applied, _ = fx.rotor_outputs(fx.no_effects(), fx.EffectOptions(rotors=True), vehicle.with_rotor_limits(low, high),
+                                  vehicle, inputs, None, healthy)
+    return applied
+
+
+def test_rotor_limits_clip_each_rotor(x64):
+    """The vehicle's rotor limits, applied by the rotor chain of ``quadjax.effects``."""
     low, high = 1500.0, 2000.0  # rad/s; hover is at about 1565
     # Inside the limits nothing changes.
     hover = _hover_inputs(V)

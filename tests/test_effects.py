@@ -154,16 +154,16 @@ def test_rotor_chain_applies_the_true_thrust_coefficient():
 
 def test_saturation_and_motor_lag():
     model = PAPER_VEHICLE
+    plant = PAPER_VEHICLE.with_rotor_limits(0.0, 2000.0)  # the limits are the simulated vehicle's
     commanded = jnp.asarray([30.0, 0.0, 0.0, 0.0])  # 4 x 2500^2 rad^2/s^2 at k_t = 7.5e-7... above 2000 rad/s
-    effects = fx.no_effects()._replace(speed_squared_min=jnp.asarray(0.0), speed_squared_max=jnp.asarray(2000.0**2),
-                                       motor_time_constant=jnp.asarray(0.05))
+    effects = fx.no_effects()._replace(motor_time_constant=jnp.asarray(0.05))
     held = fx.Held(None, None, jnp.ones(4))
     speed = jnp.full(4, 1000.0)
-    applied, rate = fx.rotor_outputs(effects, fx.EffectOptions(rotors=True, motor_lag=True), model, model, commanded, speed, held)
+    applied, rate = fx.rotor_outputs(effects, fx.EffectOptions(rotors=True, motor_lag=True), plant, model, commanded, speed, held)
     np.testing.assert_allclose(np.asarray(rate), (2000.0 - 1000.0) / 0.05, rtol=1e-5)  # toward the clipped command
     np.testing.assert_allclose(float(applied[0]), float(inputs_from_rotor_speeds_squared(model, speed**2)[0]), rtol=1e-5)
     no_lag = effects._replace(motor_time_constant=jnp.asarray(0.0))
-    applied, rate = fx.rotor_outputs(no_lag, fx.EffectOptions(rotors=True, motor_lag=True), model, model, commanded, speed, held)
+    applied, rate = fx.rotor_outputs(no_lag, fx.EffectOptions(rotors=True, motor_lag=True), plant, model, commanded, speed, held)
     np.testing.assert_array_equal(np.asarray(rate), 0.0)
     np.testing.assert_allclose(float(applied[0]), 4 * 2000.0**2 * model.thrust_coefficient, rtol=1e-5)  # saturated
 

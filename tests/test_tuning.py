@@ -14,7 +14,7 @@ import quadjax as q
 from quadjax.config import load_preset, load_scenario
 from tuning.config import parse_tuning
 from tuning.job import Problem
-from tuning.loss import LossWindows, RolloutOptions, aggregate, batch_rollouts
+from tuning.loss import LossTerms, LossWindows, aggregate, batch_rollouts, loss_options
 from tuning_helpers import tiny_table
 
 
@@ -36,18 +36,18 @@ def test_mse_equals_simulate():
     metrics, _ = q.simulate_batch(stack(gains), stack(sc), jnp.arange(2), q.PAPER_VEHICLE, q.PAPER_VEHICLE,
                                   q.make_timing(horizon=0.5, mse=(0.25, 0.5)), q.SimulationOptions(n_steps=n, controller=copts))
     per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE, q.PAPER_VEHICLE, 1e-3,
-                   RolloutOptions(n_steps=n, controller=copts))
+                   loss_options(n, copts, LossTerms(), rotor_chain=False))
     np.testing.assert_allclose(np.asarray(per["mse"][0, :, 0]), np.asarray(metrics["mse_x"]).ravel(), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(per["mse"][0, :, 1]), np.asarray(metrics["mse_y"]).ravel(), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(per["peak_tilt"][0]), np.asarray(metrics["peak_tilt"]).ravel(), rtol=1e-4)
     assert np.array_equal(np.asarray(per["diverged"][0]), np.asarray(metrics["diverged"]).ravel())
     # With the limits on, the rotors never turn faster than the limit, but Table II asks for far more.
-    limited = dataclasses.replace(copts, rotor_limits=True, rotor_speed_max=2711.0)
-    per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE, q.PAPER_VEHICLE, 1e-3,
-                   RolloutOptions(n_steps=n, controller=limited, save_every=1))
+    limited = loss_options(n, copts, LossTerms(rotor_speed_bounds=(0.0, 2711.0)), rotor_chain=True, save_every=1)
+    per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE.with_rotor_limits(0.0, 2711.0), q.PAPER_VEHICLE,
+                   1e-3, limited)
     from quadjax.dynamics import rotor_speeds_squared
 
-    applied = np.asarray(per["trajectory"][3][0, 0])
+    applied = np.asarray(per["trajectory"].inputs[0, 0])
     speeds = np.sqrt(np.maximum(np.asarray(jax.vmap(lambda u: rotor_speeds_squared(q.PAPER_VEHICLE, u))(applied)), 0.0))
     assert speeds.max() <= 2711.0 * (1 + 1e-4)
     assert float(np.max(per["peak_command_speed"])) > 2711.0 and float(np.max(per["saturated_fraction"])) > 0
@@ -65,7 +65,7 @@ def test_gradient_matches_central_differences(x64):
         problem = Problem(dataclasses.replace(cfg, gradient=mode, segment=segment))
         (value, _), grad = problem.value_and_grad(u0, seeds)
         grads[(mode, segment)] = np.asarray(grad)
-    loss = jax.jit(lambda u: problem._loss(u, seeds, problem.grad_options)[0])
+    loss = jax.jit(lambda u: problem._loss(u, seeds, problem.grad_options, problem.train_vehicle)[0])
     assert abs(float(loss(u0)) - float(value)) < 1e-12 * max(1.0, abs(float(value)))
     h = 1e-6
     fd = np.asarray([(float(loss(u0.at[i].add(h))) - float(loss(u0.at[i].add(-h)))) / (2 * h) for i in range(u0.shape[0])])

@@ -29,7 +29,7 @@ def test_default_job_matches_the_issue():
     assert not set(cfg.train_seeds) & set(cfg.test_seeds) and not set(cfg.validation_seeds) & set(cfg.train_seeds)
     opts = cfg.controller_options
     hover_speed = math.sqrt(0.75 * 9.8 / (4 * 7.5e-7))  # m g / (4 k_t), Table I
-    assert opts.rotor_limits and hover_speed < opts.rotor_speed_max < 2 * hover_speed
+    assert cfg.rotor_limits is not None and hover_speed < cfg.rotor_limits[1] < 2 * hover_speed
     assert math.degrees(opts.tilt_limit) < 90.0
     assert cfg.terms.actuator_weight > 0 and cfg.terms.tilt_weight > 0
     assert cfg.optimizer.steps <= 200 and cfg.optimizer.name == "adam"

@@ -13,32 +13,50 @@ import pytest
 import quadjax as q
 from quadjax import _trig
 from quadjax.config import load_preset, load_scenario
-from tuning.loss import LossTerms, LossWindows, RolloutOptions, tuning_rollout
+from tuning.loss import LossTerms, LossWindows, flat_rollouts, loss_options
+
+
+def _diverging_rollout_derivatives():
+    """(forward value, tangent, outputs), (reverse value, outputs), gradient of the objective of a
+    rollout that diverges (frozen by jnp.where), with respect to a scale on the reaching gains k."""
+    gains = load_preset("IAIBSMC", "hover")
+    sc = load_scenario("hover_d1").scenario
+    limits = (0.0, 2474.0)  # rad/s: thrust-to-weight 2.5, Table II diverges
+    vehicle = q.PAPER_VEHICLE.with_rotor_limits(*limits)
+    windows = LossWindows(jnp.asarray([0.1, 1.0]), jnp.asarray([0.1, 1.0]))
+    one = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
+
+    def objective(scale, options):
+        g = gains._replace(k=gains.k * scale)
+        out = flat_rollouts(one(g), one(sc), one(windows), jnp.asarray([0]), vehicle, q.PAPER_VEHICLE, 1e-3, options)
+        out = jax.tree_util.tree_map(lambda x: x[0], out)
+        return out["objective"], out
+
+    terms = LossTerms(actuator_weight=1.0, rotor_speed_bounds=limits)
+    forward = loss_options(1000, q.ControllerOptions(), terms, rotor_chain=True)
+    reverse = loss_options(1000, q.ControllerOptions(), terms, rotor_chain=True, gradient="reverse", segment=100)
+    one_ = jnp.asarray(1.0)
+    value, tangent, out = jax.jit(lambda s: jax.jvp(lambda s: objective(s, forward), (s,), (one_,), has_aux=True))(one_)
+    (value_r, out_r), grad = jax.jit(jax.value_and_grad(lambda s: objective(s, reverse), has_aux=True))(one_)
+    return (value, tangent, out), (value_r, out_r), grad
 
 
 def test_diverging_rollout_has_a_finite_gradient():
-    """A rollout that diverges (frozen by jnp.where) must not leak NaN into the gradient, in either mode."""
-    gains = load_preset("IAIBSMC", "hover")
-    sc = load_scenario("hover_d1").scenario
-    copts = q.ControllerOptions(rotor_limits=True, rotor_speed_max=2474.0)  # thrust-to-weight 2.5: Table II diverges
-    windows = LossWindows(jnp.asarray([0.1, 1.0]), jnp.asarray([0.1, 1.0]))
-    key = jax.random.key(0)
+    """A rollout that diverges (frozen by jnp.where) must not leak NaN into the gradient, in either mode.
 
-    def loss(scale, options):
-        g = gains._replace(k=gains.k * scale)
-        return tuning_rollout(g, sc, key, windows, q.PAPER_VEHICLE, q.PAPER_VEHICLE, 1e-3, options)
-
-    forward = RolloutOptions(n_steps=1000, controller=copts, terms=LossTerms(actuator_weight=1.0))
-    reverse = dataclasses.replace(forward, gradient="reverse", segment=100)
-    def objective(s, options):
-        out = loss(s, options)
-        return out["objective"], out
-
-    value, tangent, out = jax.jit(lambda s: jax.jvp(lambda s: objective(s, forward), (s,), (1.0,), has_aux=True))(1.0)
+    The saturated rollout is chaotic (rounding differences grow ~1e4-fold before it diverges), so
+    the forward and reverse programs, which XLA fuses differently, agree on the loss to float32
+    rounding times that growth only; the agreement of the two modes' values is checked in float64,
+    where that is far below the bound.
+    """
+    (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
     assert bool(out["diverged"]) and 0.5 < float(out["divergence_time"]) < 1.0, "the test needs a diverging rollout"
     assert np.isfinite(float(value)) and np.isfinite(float(tangent)), "forward mode"
-    (value_r, out_r), grad = jax.jit(jax.value_and_grad(lambda s: objective(s, reverse), has_aux=True))(1.0)
     assert bool(out_r["diverged"]) and np.isfinite(float(grad)), "reverse mode"
+    with jax.enable_x64(True):
+        (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
+    assert bool(out["diverged"]) and bool(out_r["diverged"]), "float64: the test needs a diverging rollout"
+    assert np.isfinite(float(tangent)) and np.isfinite(float(grad)), "float64"
     assert float(value_r) == pytest.approx(float(value), rel=1e-3)
 
 

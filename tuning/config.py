@@ -29,7 +29,7 @@ import math
 from pathlib import Path
 
 from quadjax.config import (
-    ConfigError, check_keys, load_toml, n_steps_for, parse_controller, parse_controller_options, read_bool, read_choice,
+    ConfigError, check_keys, load_toml, n_steps_for, parse_controller, parse_controller_options, parse_rotor_limits, read_bool, read_choice,
     read_int, read_number, read_window, scenario_names, load_scenario,
 )
 from quadjax.control import Gains
@@ -90,6 +90,7 @@ class TuningConfig:
     base_gains: Gains
     spec: ParamSpec
     controller_options: object  # quadjax.control.ControllerOptions
+    rotor_limits: tuple | None  # (Omega_min, Omega_max) rad/s of the simulated vehicle, or None
     dt: float
     horizon: float
     n_steps: int
@@ -289,6 +290,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
     if "preset" in controller:
         label = f"{label} ({controller.get('column', 'hover')})"
     options = parse_controller_options(table.get("options", {}))
+    rotor_limits = parse_rotor_limits(table.get("options", {}))
     spec = parse_parameters(table["parameters"], base, label)
 
     loss = check_keys(table.get("loss", {}), LOSS_KEYS, "loss")
@@ -320,7 +322,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
 
     tilt_limit_deg = math.degrees(options.tilt_limit)
     actuator_weight = read_number(loss, "actuator_weight", "loss", 0.0, nonnegative=True)
-    if actuator_weight > 0 and not options.rotor_limits:
+    if actuator_weight > 0 and rotor_limits is None:
         raise ConfigError("loss.actuator_weight acts on the rotor-speed limits; set options.rotor_limits = true (or the weight to 0)")
     tilt_penalty = read_number(loss, "tilt_penalty_deg", "loss", tilt_limit_deg, positive=True)
     if tilt_penalty > 90:
@@ -339,6 +341,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
         tilt_weight=read_number(loss, "tilt_weight", "loss", 0.0, nonnegative=True),
         tilt_penalty=math.radians(tilt_penalty),
         actuator_weight=actuator_weight,
+        rotor_speed_bounds=rotor_limits,
         divergence_weight=read_number(loss, "divergence_weight", "loss", 1.0, nonnegative=True),
         cvar_fraction=cvar,
     )
@@ -376,7 +379,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
     fingerprint = hashlib.sha256(json.dumps(determining, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return TuningConfig(
         name=name, description=description, label=label, base_gains=base, spec=spec, controller_options=options,
-        dt=dt, horizon=horizon, n_steps=n_steps,
+        rotor_limits=rotor_limits, dt=dt, horizon=horizon, n_steps=n_steps,
         scenario_names=tuple(n for n, _ in weights), scenario_weights=tuple(w for _, w in weights),
         mse_windows=tuple(mse_windows), max_error_windows=tuple(max_windows), terms=terms, train_saturation=train_saturation,
         train_seeds=train, validation_seeds=validation, test_seeds=test, batch=batch, shuffle_seed=shuffle,

@@ -34,13 +34,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from quadjax.config import load_scenario, write_gains_file
+from quadjax.config import load_scenario, vehicle_with_limits, write_gains_file
 from quadjax.errors import ConfigError
 from quadjax.control import Gains
 from quadjax.params import PAPER_VEHICLE
 
 from tuning.config import OptimizerConfig, TuningConfig
-from tuning.loss import LossWindows, RolloutOptions, batch_loss
+from tuning.loss import LossWindows, batch_loss, loss_options
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
@@ -59,17 +59,20 @@ class Problem:
     def __init__(self, cfg: TuningConfig, vehicle=PAPER_VEHICLE, model=PAPER_VEHICLE):
         self.cfg = cfg
         self.spec = cfg.spec
-        self.vehicle, self.model = vehicle, model
+        # The simulated vehicle has the job's rotor limits; the training rollouts may leave them
+        # out (train_saturation = false: the limits then act only through the actuator penalty).
+        self.vehicle = vehicle_with_limits(cfg.rotor_limits, vehicle)
+        self.train_vehicle = self.vehicle if cfg.train_saturation else vehicle
+        self.model = model
         self.scenarios = _stack([load_scenario(n).scenario for n in cfg.scenario_names])
         self.windows = LossWindows(jnp.asarray(cfg.mse_windows, dtype=float), jnp.asarray(cfg.max_error_windows, dtype=float))
         self.weights = jnp.asarray(cfg.scenario_weights, dtype=float)
         self.dt = jnp.asarray(cfg.dt, dtype=float)
         self.base = cfg.base_gains
-        self.grad_options = RolloutOptions(
-            n_steps=cfg.n_steps, controller=cfg.controller_options, terms=cfg.terms, gradient=cfg.gradient, segment=cfg.segment,
-            saturate=cfg.train_saturation,
-        )
-        self.eval_options = RolloutOptions(n_steps=cfg.n_steps, controller=cfg.controller_options, terms=cfg.terms)
+        limited = cfg.rotor_limits is not None
+        self.grad_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, gradient=cfg.gradient,
+                                         segment=cfg.segment, rotor_chain=limited and cfg.train_saturation)
+        self.eval_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, rotor_chain=limited)
         self.value_and_grad = jax.jit(self._value_and_grad)
         self.evaluate = jax.jit(self._evaluate)
         self.evaluate_many = jax.jit(jax.vmap(self._evaluate))  # candidates (K, P) with seeds (K, S)
@@ -77,12 +80,12 @@ class Problem:
     def gains(self, u) -> Gains:
         return self.spec.to_gains(u, self.base)
 
-    def _loss(self, u, seeds, options):
-        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, self.vehicle, self.model, self.dt, options)
+    def _loss(self, u, seeds, options, vehicle):
+        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, self.dt, options)
 
     def _value_and_grad(self, u, seeds):
         """(loss, per-rollout dict), gradient (P,)."""
-        f = lambda v: self._loss(v, seeds, self.grad_options)
+        f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle)
         if self.cfg.gradient == "reverse":
             return jax.value_and_grad(f, has_aux=True)(u)
         # Forward mode: one tangent per parameter; the primal does not depend on the tangent, so
@@ -92,7 +95,7 @@ class Problem:
         return (loss, per), tangents
 
     def _evaluate(self, u, seeds):
-        return self._loss(u, seeds, self.eval_options)
+        return self._loss(u, seeds, self.eval_options, self.vehicle)
 
 
 # --- optax -----------------------------------------------------------------------------------------

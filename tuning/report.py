@@ -17,7 +17,7 @@ Held-out seeds are the job's test seeds: all of them on the training scenarios, 
 ``report.seeds`` on other scenarios with noise, one on noise-free scenarios (their rollouts do
 not depend on the seed). "Table II" means the preset's hover column on hover scenarios and its
 tracking column on tracking scenarios; the tuned gains are the same on every scenario. Every
-number comes from ``tuning.loss.tuning_rollout``, whose x MSE equals ``quadjax.simulate``'s.
+number comes from ``tuning.loss.flat_rollouts``: the simulator's own rollouts, so its x MSE is ``quadjax.simulate``'s.
 """
 
 from __future__ import annotations
@@ -35,13 +35,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.config import load_preset, load_scenario
+from quadjax.config import load_preset, load_scenario, vehicle_with_limits
 from quadjax.control import ControllerOptions, Gains
 from quadjax.params import PAPER_VEHICLE
-from quadjax.simulate import TrajectorySample
 
 from tuning.config import TuningConfig
-from tuning.loss import LossWindows, RolloutOptions, flat_rollouts
+from tuning.loss import LossWindows, flat_rollouts, loss_options
 
 PAPER_MODEL = ControllerOptions()  # the paper's model: no rotor limits, no tilt limit beyond asin's range
 RESPONSE_SCENARIOS = ("hover_d1", "hover_d6")
@@ -65,8 +64,9 @@ def reference_gains(cfg: TuningConfig, scenario: str) -> Gains:
 
 
 def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptions, seeds_for: Callable,
-             save_every: int = 0, dt: float | None = None) -> dict:
-    """Roll out every (label, scenario) on its seeds at the scenario's own horizon.
+             save_every: int = 0, dt: float | None = None, rotor_limits: tuple | None = None) -> dict:
+    """Roll out every (label, scenario) on its seeds at the scenario's own horizon, with the
+    controller ``options`` on a vehicle whose rotors are limited to ``rotor_limits`` (rad/s; None: no limits).
 
     gains: {label: Gains or {scenario: Gains}}; seeds_for(label, scenario) -> list of seeds.
     Returns {(label, scenario): dict of NumPy arrays over the seeds (and the trajectory of the first seed)}.
@@ -91,11 +91,12 @@ def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptio
             w = specs[s].metrics.get("mse_window", (20.0, 30.0))
             w = (min(w[0], horizon - dt), min(w[1], horizon))
             windows.append(w)
-        options_r = RolloutOptions(n_steps=n_steps, controller=options, terms=cfg.terms, save_every=every)
+        terms = dataclasses.replace(cfg.terms, rotor_speed_bounds=rotor_limits)
+        options_r = loss_options(n_steps, options, terms, rotor_chain=rotor_limits is not None, save_every=every)
         per = jax.jit(flat_rollouts, static_argnames=("options",))(
             _stack([pick(l, s) for l, s, _ in items]), _stack([specs[s].scenario for _, s, _ in items]),
             LossWindows(jnp.asarray(windows, dtype=float), jnp.asarray(windows, dtype=float)),
-            jnp.asarray([seed for _, _, seed in items], dtype=jnp.uint32), PAPER_VEHICLE, PAPER_VEHICLE,
+            jnp.asarray([seed for _, _, seed in items], dtype=jnp.uint32), vehicle_with_limits(rotor_limits), PAPER_VEHICLE,
             jnp.asarray(dt, dtype=float), options=options_r,
         )
         per = jax.tree_util.tree_map(np.asarray, per)
@@ -103,7 +104,7 @@ def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptio
             rows = [i for i, it in enumerate(items) if it[:2] == key]
             entry = {k: v[rows] for k, v in per.items() if k != "trajectory"}
             if "trajectory" in per:
-                entry["trajectory"] = tuple(x[rows[0]] for x in per["trajectory"])
+                entry["trajectory"] = jax.tree_util.tree_map(lambda x: x[rows[0]], per["trajectory"])
             out[key] = entry
     return out
 
@@ -127,14 +128,6 @@ def summarise(entry: dict) -> dict:
         "saturated_fraction": float(np.mean(entry["saturated_fraction"])),
         "peak_tilt": float(np.max(entry["peak_tilt"][~d.astype(bool)])) if (~d.astype(bool)).any() else math.nan,
     }
-
-
-def as_trajectory(saved) -> TrajectorySample:
-    """A ``TrajectorySample`` for ``quadjax.plots`` from the (time, position, reference, inputs) the rollout saved."""
-    time_, position, reference, inputs = (np.asarray(x) for x in saved)
-    n = len(time_)
-    zeros = lambda k: np.zeros((n, k), position.dtype)
-    return TrajectorySample(time_, position, zeros(6), reference, zeros(2), zeros(6), zeros(6), inputs)
 
 
 def _fmt(x, digits=3) -> str:
@@ -209,7 +202,8 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
         f"(all {len(test)} test seeds on {', '.join(sorted(training))}, {cfg.report.seeds} on other noisy scenarios)")
     # The 'primary' comparisons (all test seeds): tuned within the limits, Table II in the paper's model.
     limited = evaluate(cfg, gains, scenarios, cfg.controller_options,
-                       lambda l, s: seeds_for(l, s, l != "Table II"), save_every=cfg.report.save_every)
+                       lambda l, s: seeds_for(l, s, l != "Table II"), save_every=cfg.report.save_every,
+                       rotor_limits=cfg.rotor_limits)
     paper = evaluate(cfg, gains, scenarios, PAPER_MODEL,
                      lambda l, s: seeds_for(l, s, l == "Table II"), save_every=cfg.report.save_every)
     rows = []
@@ -220,8 +214,8 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
 
     # Figures.
     figures = [loss_figure(cfg, result.history, out / "loss_curves.png")]
-    pairs = lambda s: {"Table II (paper model)": as_trajectory(paper[("Table II", s)]["trajectory"]),
-                       "tuned (limits)": as_trajectory(limited[("tuned", s)]["trajectory"])}
+    pairs = lambda s: {"Table II (paper model)": paper[("Table II", s)]["trajectory"],
+                       "tuned (limits)": limited[("tuned", s)]["trajectory"]}
     for s in RESPONSE_SCENARIOS:
         if s in scenarios and "trajectory" in limited[("tuned", s)]:
             figures.append(plots.hover_response(pairs(s), out / f"response_{s}.png",
@@ -264,8 +258,9 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
         "initial_validation_loss": result.initial_val, "skipped_steps": result.skipped, "stopped_early": result.stopped_early,
         "tuning_seconds": result.elapsed, "evaluation_seconds": eval_seconds, "headline": headline,
         "tuned": dict(zip(cfg.spec.labels, map(float, np.asarray(cfg.spec.values(jnp.asarray(result.u)))))),
-        "limits": {"rotor_limits": cfg.controller_options.rotor_limits, "rotor_speed_max": cfg.controller_options.rotor_speed_max,
-                   "rotor_speed_min": cfg.controller_options.rotor_speed_min,
+        "limits": {"rotor_limits": cfg.rotor_limits is not None,
+                   "rotor_speed_max": cfg.rotor_limits[1] if cfg.rotor_limits else None,
+                   "rotor_speed_min": cfg.rotor_limits[0] if cfg.rotor_limits else None,
                    "tilt_limit_deg": math.degrees(cfg.controller_options.tilt_limit)},
         **extra,
     }
@@ -283,7 +278,7 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
 def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=None) -> str:
     opts = cfg.controller_options
     lines = [f"# Tuning report: {cfg.name}", "", cfg.description, ""]
-    limits = (f"rotor speeds in [{opts.rotor_speed_min:g}, {opts.rotor_speed_max:g}] rad/s" if opts.rotor_limits
+    limits = (f"rotor speeds in [{cfg.rotor_limits[0]:g}, {cfg.rotor_limits[1]:g}] rad/s" if cfg.rotor_limits
               else "no rotor limits") + f", commanded tilt within {math.degrees(opts.tilt_limit):g} deg"
     lines += [
         f"- initial gains: {cfg.label}; tuned: {', '.join(cfg.spec.labels)}",
