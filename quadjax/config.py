@@ -31,6 +31,7 @@ from quadjax.control import ATTITUDE_DERIVATIVES, GAIN_NAMES, K_ESTIMATES, Contr
 from quadjax.disturbances import AXES, BASE_DISTURBANCE, Disturbance, make_disturbance
 from quadjax.references import Reference, ellipse, hover, spiral
 from quadjax.errors import ConfigError
+from quadjax.io import atomic_write_text
 from quadjax.simulate import SimulationOptions, Timing, make_timing
 
 CONFIG_DIR = Path(os.environ.get("QUADJAX_CONFIGS", Path(__file__).resolve().parent.parent / "configs"))
@@ -192,12 +193,12 @@ def gains_to_table(gains: Gains) -> dict:
 
 
 def write_gains_file(path, gains: Gains, comment: str = "") -> None:
-    """Write a gains file that ``simulate`` and ``reproduce`` accept."""
+    """Write a gains file that ``simulate`` and ``reproduce`` accept (atomically, ``quadjax.io``)."""
     lines = [f"# {line}" for line in comment.splitlines()] + ["[gains]"]
     for name, value in gains_to_table(gains).items():
         text = repr(value) if isinstance(value, float) else "[" + ", ".join(repr(v) for v in value) + "]"
         lines.append(f"{name} = {text}")
-    Path(path).write_text("\n".join(lines) + "\n")
+    atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def load_gains_file(path) -> Gains:

@@ -20,6 +20,7 @@ import dataclasses
 import functools
 import hashlib
 import json
+import io
 import math
 import os
 import sys
@@ -32,7 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from quadjax.errors import ConfigError
+from quadjax.errors import ConfigError, FilesystemError
+from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
 from quadjax.simulate import SimulationOptions, Timing, simulate_rollouts
 
 MANIFEST = "manifest.json"
@@ -141,35 +143,16 @@ class Progress:
         self.stream.flush()
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with tmp.open("wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:  # Ctrl-C mid-write: leave no temporary file behind
-        tmp.unlink(missing_ok=True)
-        raise
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    _atomic_write_bytes(Path(path), text.encode())
-
-
 def _save_chunk(path: Path, arrays: dict) -> None:
-    import io
-
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    _atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_bytes(path, buffer.getvalue())
 
 
 def prepare_folder(out: Path, job: Job, chunk_size: int, resume: bool) -> int:
     """Create or check the output folder; returns the chunk size to use (the stored one on resume)."""
     if out.exists() and not out.is_dir():
-        raise ConfigError(f"output folder {str(out)!r} is a file; allowed: a folder path (new, or one made by this config with --resume)")
+        check_output_folder(out)  # raises: the path is a file
     manifest_path = out / MANIFEST
     if manifest_path.exists():
         manifest = json.loads(manifest_path.read_text())
@@ -185,13 +168,11 @@ def prepare_folder(out: Path, job: Job, chunk_size: int, resume: bool) -> int:
         return int(manifest["chunk_size"])
     if out.exists() and any(out.iterdir()) and not resume:
         raise ConfigError(f"output folder {str(out)!r} is not empty and was not made by quadjax; choose a new --out")
-    try:
-        (out / "chunks").mkdir(parents=True, exist_ok=True)
-    except OSError as exc:  # e.g. a parent is a file, or no permission
-        raise ConfigError(f"output folder {str(out)!r} cannot be created: {exc.strerror or exc}; allowed: a folder path") from None
-    if jax.process_index() == 0:
+    check_output_folder(out)  # creatable and writable, before anything compiles
+    if jax.process_index() == 0:  # the manifest first: if it cannot be written, the folder stays empty for a rerun
         manifest = {"digest": job.digest, "chunk_size": chunk_size, "n_rollouts": job.n_rollouts, "identity": job.identity}
         atomic_write_text(manifest_path, json.dumps(manifest, indent=1, sort_keys=True, default=str))
+    (out / "chunks").mkdir(exist_ok=True)
     return chunk_size
 
 
@@ -309,6 +290,10 @@ def run_job(job: Job, out_dir, *, memory_budget_mb: float = DEFAULT_MEMORY_BUDGE
             stream.write("\n")
         stream.write(f"interrupted: {done} of {total} rollouts are saved in {out}/chunks; resume with {resume_hint or '--resume'}\n")
         raise Interrupted() from None
+    except FilesystemError as exc:  # disk full, say: the finished chunks stay, a resume completes the job
+        if bar:
+            stream.write("\n")
+        raise exc.with_hint(f"{done} of {total} rollouts are saved in {out}/chunks; free space, then resume with {resume_hint or '--resume'}")
     if bar:
         bar.update(done, final=True)
     if jax.process_count() > 1:  # nobody exits (JAX's shutdown barrier times out) until every chunk is written

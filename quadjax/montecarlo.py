@@ -36,9 +36,7 @@ Everything runs through ``quadjax.engine``: chunked, sharded, resumable, same se
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import math
 import zlib
 from pathlib import Path
@@ -55,7 +53,10 @@ from quadjax.config import (
 )
 from quadjax.disturbances import AXES, Disturbance
 from quadjax.effects import EffectOptions, Effects
-from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, atomic_write_text, run_job
+from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, run_job
+from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
+from quadjax.io import atomic_write_text, write_csv
+from quadjax.tree import stack_numpy
 from quadjax.metrics import METRIC_NAMES
 from quadjax.params import PAPER_VEHICLE, Vehicle
 from quadjax.simulate import SimulationOptions, make_timing
@@ -711,7 +712,7 @@ def tracking_error(saved) -> dict:
 def build_job(study: Study, trials: Trials | None = None) -> Job:
     trials = trials or draw_trials(study)
     gains = [load_preset(c, study.column) for c in study.controllers]
-    gains = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *gains)
+    gains = stack_numpy(gains)
     reference = jax.tree_util.tree_map(np.asarray, load_scenario(study.scenario).scenario.reference)
     nominal = jax.tree_util.tree_map(lambda x: np.asarray(x, float), PAPER_VEHICLE)
     with_effects = study.effect_options.active
@@ -863,13 +864,7 @@ def _format(v) -> str:
 
 
 def _write_csv(path: Path, header, rows) -> Path:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(header)
-    for row in rows:
-        writer.writerow([_format(v) for v in row])
-    atomic_write_text(path, buffer.getvalue())
-    return path
+    return write_csv(path, header, ([_format(v) for v in row] for row in rows), lineterminator="\n")
 
 
 def _level_header(study: Study) -> list:
@@ -983,7 +978,10 @@ def run(study: Study, out_dir, *, resume: bool = False, progress: bool = True, r
     results = run_job(job, out, memory_budget_mb=study.memory_budget_mb, resume=resume, progress=progress, resume_hint=resume_hint)
     if results is None:  # a non-zero process of a multi-process run
         return {}, None
-    return write_results(study, results, out, trials)
+    try:
+        return write_results(study, results, out, trials)
+    except FilesystemError as exc:
+        raise exc.with_hint(f"every rollout is saved in {out}/chunks; free space, then resume with {resume_hint or '--resume'}")
 
 
 def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = True) -> tuple[dict, Analysis | None]:
@@ -991,3 +989,23 @@ def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = 
     study = load_study(config_path)
     out = Path(out_dir) if out_dir else Path("out/montecarlo") / Path(config_path).stem
     return run(study, out, resume=resume, progress=progress, resume_hint=f"quadjax montecarlo {config_path} --out {out} --resume")
+
+
+def main(args) -> int:
+    """``quadjax montecarlo``: run the config, print the summary and what was written (the plots as a count)."""
+    from quadjax.engine import Interrupted, initialize_distributed
+
+    initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    try:
+        written, analysis = run_study(args.config, args.out, resume=args.resume, progress=not args.quiet)
+    except Interrupted:
+        return EXIT_INTERRUPTED
+    if analysis is not None:
+        print(format_summary(analysis), end="")
+    for name, path in written.items():
+        if not name.startswith("plot_"):
+            print(f"wrote {path}")
+    plots = sum(name.startswith("plot_") for name in written)
+    if plots:
+        print(f"wrote {plots} plots")
+    return 0

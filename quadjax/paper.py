@@ -8,9 +8,7 @@ PNG figures like the paper's Figs. 3-14. Nothing here is tuned to match the pape
 
 from __future__ import annotations
 
-import csv
 import math
-import os
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -21,8 +19,11 @@ import numpy as np
 
 from quadjax.config import CONTROLLERS, load_gains_file, load_preset, load_scenario
 from quadjax.control import Gains
+from quadjax.errors import ConfigError, FilesystemError
+from quadjax.io import atomic_write_text, check_output_folder, write_csv
 from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import SimulationOptions, TrajectorySample, make_timing, simulate_batch
+from quadjax.tree import stack
 
 HOVER_GROUPS = ("hover_d1", "hover_d2", "hover_d3", "hover_d4", "hover_d5", "hover_d6")
 TABLE3_GROUPS = HOVER_GROUPS[1:]
@@ -77,10 +78,6 @@ class Run(NamedTuple):
     trajectories: dict  # (controller, scenario) -> TrajectorySample of NumPy arrays
 
 
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
-
-
 def run_scenarios(controllers: dict, scenarios, horizon: float, seeds: int, save_every: int, dt: float = 1e-3, windows=None) -> Run:
     """Run every controller (name -> Gains) on every named scenario for ``seeds`` noise seeds."""
     specs = [load_scenario(name) for name in scenarios]
@@ -97,9 +94,9 @@ def run_scenarios(controllers: dict, scenarios, horizon: float, seeds: int, save
         horizon=horizon,
     )
     options = SimulationOptions(n_steps=n_steps, save_every=save_every)
-    gains = _stack(list(controllers.values()))
+    gains = stack(list(controllers.values()))
     metrics, traj = simulate_batch(
-        gains, _stack([s.scenario for s in specs]), jnp.arange(seeds), PAPER_VEHICLE, PAPER_VEHICLE, timing, options
+        gains, stack([s.scenario for s in specs]), jnp.arange(seeds), PAPER_VEHICLE, PAPER_VEHICLE, timing, options
     )
     metrics = {k: np.asarray(v) for k, v in metrics.items()}
     trajectories = {}
@@ -152,13 +149,8 @@ def divergence_rows(runs: list[Run]) -> list[Row]:
 
 def write_rows(path: Path, rows: list[Row]) -> None:
     """A tidy CSV, one row per controller x scenario x metric; written atomically."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(["controller", "scenario", "metric", "ours", "paper"])
-        for r in rows:
-            writer.writerow([r.controller, r.scenario, r.metric, f"{r.ours:.6g}", "" if math.isnan(r.paper) else f"{r.paper:.6g}"])
-    os.replace(tmp, path)
+    cells = [[r.controller, r.scenario, r.metric, f"{r.ours:.6g}", "" if math.isnan(r.paper) else f"{r.paper:.6g}"] for r in rows]
+    write_csv(path, ["controller", "scenario", "metric", "ours", "paper"], cells)
 
 
 def format_rows(rows: list[Row], title: str) -> str:
@@ -225,8 +217,7 @@ def reproduce(
     extra_gains: {label: gains file} run beside the presets (for both hover and tracking).
     Returns {"table3": rows, "table4": rows, "figures": [paths], "seconds": wall time}.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = check_output_folder(out_dir)
     start = time.perf_counter()
     log(f"hover: {len(CONTROLLERS) + len(extra_gains or {})} controllers x {len(HOVER_GROUPS)} groups x {seeds} seeds, {hover_horizon:g} s")
     hover = run_scenarios(controller_gains("hover", extra_gains), HOVER_GROUPS, hover_horizon, seeds, save_every)
@@ -236,12 +227,15 @@ def reproduce(
     log(f"  done in {time.perf_counter() - start:.1f} s")
     table3 = table3_rows(hover)
     table4 = table4_rows([hover, tracking]) + divergence_rows([hover, tracking])
-    write_rows(out / "table3.csv", table3)
-    write_rows(out / "table4.csv", table4)
-    (out / "tables.md").write_text(markdown_tables(table3, table4))
-    log(format_rows(table3, "Table III: MSE of x over (20, 30) s [m^2]"))
-    log(format_rows(table4, "Table IV and tracking metrics"))
-    paths = make_figures(out, hover, tracking, table3) if figures else []
+    try:
+        write_rows(out / "table3.csv", table3)
+        write_rows(out / "table4.csv", table4)
+        atomic_write_text(out / "tables.md", markdown_tables(table3, table4))
+        log(format_rows(table3, "Table III: MSE of x over (20, 30) s [m^2]"))
+        log(format_rows(table4, "Table IV and tracking metrics"))
+        paths = make_figures(out, hover, tracking, table3) if figures else []
+    except FilesystemError as exc:
+        raise exc.with_hint("free space, then run the same command again") from None
     seconds = time.perf_counter() - start
     log(f"wrote {out / 'table3.csv'}, {out / 'table4.csv'}, {out / 'tables.md'} and {len(paths)} figures in {seconds:.1f} s")
     return {"table3": table3, "table4": table4, "figures": paths, "seconds": seconds}
@@ -283,3 +277,17 @@ def make_figures(out: Path, hover: Run, tracking: Run, table3: list[Row]) -> lis
             paper[r.controller][r.scenario] = r.paper
     paths.append(plots.bar_table(ours, out / "table3_mse.png", "Table III: MSE of x over (20, 30) s", paper_values=paper))
     return [Path(p) for p in paths]
+
+
+def main(args) -> int:
+    """``quadjax reproduce``: check the arguments and the output folder, then run everything."""
+    extra = {}
+    for path in args.gains or ():
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"--gains: file {path!r} does not exist")
+        extra[p.stem] = p
+    if args.seeds < 1:
+        raise ConfigError(f"--seeds must be >= 1, got {args.seeds}")
+    reproduce(args.out, seeds=args.seeds, extra_gains=extra, figures=not args.no_figures)
+    return 0

@@ -16,9 +16,7 @@ The rollouts run through ``quadjax.engine`` (chunked, sharded, resumable). Resul
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import itertools
 import math
 from pathlib import Path
@@ -34,7 +32,10 @@ from quadjax.config import (
 )
 from quadjax.control import GAIN_NAMES, Gains
 from quadjax.disturbances import AXES
-from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, atomic_write_text, run_job
+from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, run_job
+from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
+from quadjax.io import write_csv
+from quadjax.tree import broadcast, index, stack_numpy
 from quadjax.metrics import METRIC_NAMES
 from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import SimulationOptions, make_timing
@@ -288,7 +289,7 @@ def rollout_labels(sweep: Sweep, indices: np.ndarray):
 def build_job(sweep: Sweep) -> Job:
     gains = gain_table(sweep)
     scenarios = [load_scenario(s).scenario for s in sweep.scenarios]
-    stacked = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *scenarios)
+    stacked = stack_numpy(scenarios)
     seeds = np.asarray(sweep.seeds)
     vehicle = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype=float), PAPER_VEHICLE)
 
@@ -296,7 +297,7 @@ def build_job(sweep: Sweep) -> Job:
         c, s, p, k = rollout_labels(sweep, indices)
         n = len(indices)
         scen = jax.tree_util.tree_map(lambda x: jnp.asarray(x[s], dtype=float), stacked)
-        vehicles = jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), vehicle)
+        vehicles = broadcast(vehicle, n)
         return _unflatten_gains(gains[c, p]), scen, jnp.asarray(seeds[k]), vehicles, vehicles
 
     return Job(sweep.n_rollouts, make_inputs, sweep.timing, sweep.options, sweep.keep, sweep.identity)
@@ -306,12 +307,8 @@ def build_job(sweep: Sweep) -> Job:
 
 
 def _write_csv(path: Path, header, columns) -> None:
-    buffer = io.StringIO()
-    writer = csv.writer(buffer)
-    writer.writerow(header)
-    for row in zip(*columns):
-        writer.writerow([f"{v:.7g}" if isinstance(v, (float, np.floating)) else v for v in row])
-    atomic_write_text(path, buffer.getvalue())
+    cell = lambda v: f"{v:.7g}" if isinstance(v, (float, np.floating)) else v
+    write_csv(path, header, ([cell(v) for v in row] for row in zip(*columns)))
 
 
 def rollout_table(sweep: Sweep, results: dict) -> tuple[list, list]:
@@ -354,10 +351,32 @@ class _quiet_nan:
         self._w.__exit__(*exc)
 
 
-def write_results(sweep: Sweep, results: dict, out: Path) -> dict:
-    """Write every table, plot and gains file; return {name: path}."""
+def safe_points(divergence_rate: np.ndarray) -> np.ndarray:
+    """(C, P) booleans: the points that diverged for no seed in any scenario (rates of shape (C, Sc, P))."""
+    return divergence_rate.max(axis=1) == 0
+
+
+def best_scores(score: np.ndarray, divergence_rate: np.ndarray) -> np.ndarray:
+    """The scores (C, P) that a best point is chosen by: NaN for the points that may not be chosen.
+
+    Per controller, the points that never diverged; where every point diverged for some seed,
+    every point with a score (its statistic over the non-diverged seeds). A NaN score (every
+    seed of every scenario diverged) is never chosen.
+    """
+    safe = safe_points(divergence_rate)
+    allowed = np.where(safe.any(axis=1, keepdims=True), safe, True)
+    return np.where(allowed, score, np.nan)
+
+
+def write_results(sweep: Sweep, results: dict, out: Path, notes: list | None = None) -> dict:
+    """Write every table, plot and gains file; return {name: path}.
+
+    notes: if given, a list that receives a line per controller whose best point had to be
+    chosen among diverged points, or could not be chosen at all.
+    """
     from quadjax import plots
 
+    notes = [] if notes is None else notes
     written = {}
     header, columns = rollout_table(sweep, results)
     _write_csv(out / "rollouts.csv", header, columns)
@@ -373,21 +392,26 @@ def write_results(sweep: Sweep, results: dict, out: Path) -> dict:
     written["aggregate"] = out / "aggregate.csv"
 
     # Best points per controller: the objective statistic averaged over scenarios, among points
-    # that never diverged (all points if every one diverged somewhere).
+    # that never diverged; if every point diverged for some seed, among the points with a score
+    # (said in a note); a point that diverged for every seed (score NaN) is never ranked.
     metric, statistic = sweep.objective
     with _quiet_nan():  # a point that diverged in every scenario scores NaN, without a warning
         score = np.nanmean(stats[f"{metric}_{statistic}"], axis=1)  # (C, P)
-    safe = (stats["divergence_rate"].max(axis=1) == 0)
+    rank_score = best_scores(score, stats["divergence_rate"])
     rows = []
     for c, name in enumerate(sweep.controllers):
-        candidate = np.where(safe[c] if safe[c].any() else np.ones(P, bool), score[c], np.inf)
-        candidate = np.where(np.isnan(candidate), np.inf, candidate)
-        ranking = np.argsort(candidate, kind="stable")[: min(10, P)]
+        rankable = np.flatnonzero(np.isfinite(rank_score[c]))
+        if not rankable.size:
+            notes.append(f"{name}: every gain point diverged for every seed; no best point (no rows in best.csv, no best_gains_{name}.toml)")
+            continue
+        if not safe_points(stats["divergence_rate"])[c].any():
+            notes.append(f"{name}: every gain point diverged for some seed; best.csv ranks them by their non-diverged seeds "
+                         "(see its divergence_rate column)")
+        ranking = rankable[np.argsort(rank_score[c, rankable], kind="stable")][: min(10, P)]
         for rank, p in enumerate(ranking):
             rows.append((name, rank + 1, int(p), *sweep.points[p], float(score[c, p]), float(stats["divergence_rate"][c, :, p].max())))
         best = ranking[0]
-        gains = _unflatten_gains(gain_table(sweep)[c, best][None])
-        gains = jax.tree_util.tree_map(lambda x: x[0], gains)
+        gains = index(_unflatten_gains(gain_table(sweep)[c, best][None]), 0)
         path = out / f"best_gains_{name}.toml"
         write_gains_file(path, gains, f"best {name} point of a quadjax sweep: {metric} ({statistic} over seeds, mean over scenarios) = {score[c, best]:.6g}")
         written[f"best_gains_{name}"] = path
@@ -409,7 +433,7 @@ def write_results(sweep: Sweep, results: dict, out: Path) -> dict:
             for d, label in enumerate(labels):
                 written[f"slice_{key}_{d}"] = plots.sweep_slice(
                     sweep.points, d, stats[f"{metric}_median"][c, s], stats[f"{metric}_p5"][c, s], stats[f"{metric}_p95"][c, s],
-                    score[c], out / f"slice_{key}_{_safe(label)}.png", label, metric, f"{name}, {scen}", grid=sweep.method == "grid",
+                    rank_score[c], out / f"slice_{key}_{_safe(label)}.png", label, metric, f"{name}, {scen}", grid=sweep.method == "grid",
                 )
     return written
 
@@ -418,8 +442,13 @@ def _safe(label: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label).strip("_")
 
 
-def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = True) -> dict:
-    """Parse, run (or resume) and write a sweep; returns {name: path} of what was written."""
+def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = True, log=print) -> dict:
+    """Parse, run (or resume) and write a sweep; returns {name: path} of what was written.
+
+    A write that fails (disk full) raises ``FilesystemError`` whose hint is the ``--resume``
+    command: the finished chunks stay, and the resume writes the tables from them. ``log``
+    receives a warning per controller whose best point could not be chosen among healthy points.
+    """
     sweep = load_sweep(config_path)
     out = Path(out_dir) if out_dir else Path("out/sweeps") / Path(config_path).stem
     job = build_job(sweep)
@@ -427,4 +456,29 @@ def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = 
     results = run_job(job, out, memory_budget_mb=sweep.memory_budget_mb, resume=resume, progress=progress, resume_hint=hint)
     if results is None:  # a non-zero process of a multi-process run
         return {}
-    return write_results(sweep, results, out)
+    notes = []
+    try:
+        written = write_results(sweep, results, out, notes)
+    except FilesystemError as exc:
+        raise exc.with_hint(f"every rollout is saved in {out}/chunks; free space, then resume with {hint}")
+    for note in notes:
+        log(f"warning: {note}")
+    return written
+
+
+def main(args) -> int:
+    """``quadjax sweep``: run the config, print what was written (the plots as a count)."""
+    from quadjax.engine import Interrupted, initialize_distributed
+
+    initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+    try:
+        written = run_sweep(args.config, args.out, resume=args.resume, progress=not args.quiet)
+    except Interrupted:
+        return EXIT_INTERRUPTED
+    for name, path in written.items():
+        if not name.startswith(("heatmap_", "slice_")):
+            print(f"wrote {path}")
+    plots = sum(name.startswith(("heatmap_", "slice_")) for name in written)
+    if plots:
+        print(f"wrote {plots} plots")
+    return 0

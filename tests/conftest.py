@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 import quadjax as q
+from quadjax import tree as _tree
 from quadjax.config import load_preset, load_scenario
+from quadjax.tree import index  # noqa: F401 (used by the tests)
 
 PRESETS = ("AIBC", "IAIBC", "IAIIBC", "IAIBSMC")
 """The four controllers of Table II, in the paper's order."""
@@ -24,12 +26,7 @@ jit_rollout = jax.jit(q.rollout, static_argnames=("options",))
 
 def stack(*trees):
     """Stack pytrees of identical structure along a new leading axis."""
-    return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
-
-
-def index(tree, i):
-    """Leaf-wise ``x[i]`` of a batched pytree."""
-    return jax.tree_util.tree_map(lambda x: x[i], tree)
+    return _tree.stack(trees)
 
 
 def tree_allclose(a, b, rtol: float = 1e-6, atol: float = 1e-6) -> bool:

@@ -3,25 +3,15 @@
 import argparse
 import sys
 
-from quadjax.cli import EXIT_CONFIG_ERROR, add_tune_arguments
-from quadjax.errors import ConfigError
+from quadjax.errors import run_reporting_errors
+from tuning.cli import add_arguments, main as run
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tuning", description="Tune controller gains with optax from a TOML config.")
-    add_tune_arguments(parser)
+    add_arguments(parser)
     args = parser.parse_args(argv)
-    from tuning.job import run_config
-
-    try:
-        run_config(args.config, args.out, resume=args.resume, report=False if args.no_report else None)
-    except ConfigError as exc:
-        print(f"python -m tuning: error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG_ERROR
-    except KeyboardInterrupt:
-        print("python -m tuning: interrupted (resume with --resume)", file=sys.stderr)
-        return 130
-    return 0
+    return run_reporting_errors("python -m tuning", lambda: run(args), interrupted="interrupted (resume with --resume)")
 
 
 if __name__ == "__main__":

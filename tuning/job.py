@@ -21,10 +21,9 @@ a resumed job needs to reach the same result as an uninterrupted one.
 from __future__ import annotations
 
 import io
-import sys
 import json
 import math
-import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -35,19 +34,17 @@ import numpy as np
 import optax
 
 from quadjax.config import load_scenario, write_gains_file
-from quadjax.errors import ConfigError
+from quadjax.errors import ConfigError, FilesystemError
+from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
 from quadjax.control import Gains
 from quadjax.params import PAPER_VEHICLE
+from quadjax.tree import stack
 
 from tuning.config import OptimizerConfig, TuningConfig
 from tuning.loss import LossWindows, RolloutOptions, batch_loss
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
-
-
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
 # --- the problem: loss, gradient, evaluation -------------------------------------------------------
@@ -60,7 +57,7 @@ class Problem:
         self.cfg = cfg
         self.spec = cfg.spec
         self.vehicle, self.model = vehicle, model
-        self.scenarios = _stack([load_scenario(n).scenario for n in cfg.scenario_names])
+        self.scenarios = stack([load_scenario(n).scenario for n in cfg.scenario_names])
         self.windows = LossWindows(jnp.asarray(cfg.mse_windows, dtype=float), jnp.asarray(cfg.max_error_windows, dtype=float))
         self.weights = jnp.asarray(cfg.scenario_weights, dtype=float)
         self.dt = jnp.asarray(cfg.dt, dtype=float)
@@ -136,21 +133,6 @@ def batch_seeds(cfg: TuningConfig, step: int) -> np.ndarray:
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside ``path``, flush it to disk, then rename over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 class State(NamedTuple):
@@ -261,7 +243,16 @@ def run(
     ckpt = out / CHECKPOINT
     if ckpt.exists() and not resume:
         raise ConfigError(f"{ckpt} exists: pass --resume to continue that job, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_folder(out)  # creatable and writable, before anything compiles
+    try:
+        return _run(cfg, out, resume=resume, log=log, on_step=on_step, problem=problem, report=report)
+    except FilesystemError as exc:  # the last checkpoint stays: a resume continues from it
+        raise exc.with_hint(f"the last checkpoint is kept in {out}; free space, then run the same command with --resume") from None
+
+
+def _run(cfg: TuningConfig, out: Path, *, resume: bool, log: Callable, on_step: Callable | None, problem: Problem | None,
+         report: bool | None) -> Result:
+    ckpt = out / CHECKPOINT
     optimizer = make_optimizer(cfg.optimizer)
     problem = problem or Problem(cfg)
     spec = cfg.spec
@@ -350,9 +341,7 @@ def write_outputs(cfg: TuningConfig, out: Path, state: State, tuned: Gains) -> d
     comment = (f"Tuned by `quadjax tune` ({cfg.name}): {cfg.description}\n"
                f"from {cfg.label}; best validation loss {state.best_val:.6g} at step {state.best_step} of {state.step}\n"
                f"tuned: " + ", ".join(f"{l} = {v:.6g}" for l, v in zip(cfg.spec.labels, values)))
-    tmp = out / "tuned_gains.toml.tmp"
-    write_gains_file(tmp, tuned, comment)
-    os.replace(tmp, gains_path)
+    write_gains_file(gains_path, tuned, comment)
     header = ["step", "loss", "val_loss", "grad_norm", "seconds", "skipped", "diverged", "lr", *cfg.spec.labels]
     lines = [",".join(header)]
     for row in state.history:

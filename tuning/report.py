@@ -22,9 +22,7 @@ number comes from ``tuning.loss.tuning_rollout``, whose x MSE equals ``quadjax.s
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import time
@@ -37,8 +35,10 @@ import numpy as np
 
 from quadjax.config import load_preset, load_scenario
 from quadjax.control import ControllerOptions, Gains
+from quadjax.io import atomic_write_text, write_csv
 from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import TrajectorySample
+from quadjax.tree import stack
 
 from tuning.config import TuningConfig
 from tuning.loss import LossWindows, RolloutOptions, flat_rollouts
@@ -46,10 +46,6 @@ from tuning.loss import LossWindows, RolloutOptions, flat_rollouts
 PAPER_MODEL = ControllerOptions()  # the paper's model: no rotor limits, no tilt limit beyond asin's range
 RESPONSE_SCENARIOS = ("hover_d1", "hover_d6")
 TRACKING_FIGURES = ("ellipse_d6", "spiral_d6")
-
-
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
 def _has_noise(spec) -> bool:
@@ -93,7 +89,7 @@ def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptio
             windows.append(w)
         options_r = RolloutOptions(n_steps=n_steps, controller=options, terms=cfg.terms, save_every=every)
         per = jax.jit(flat_rollouts, static_argnames=("options",))(
-            _stack([pick(l, s) for l, s, _ in items]), _stack([specs[s].scenario for _, s, _ in items]),
+            stack([pick(l, s) for l, s, _ in items]), stack([specs[s].scenario for _, s, _ in items]),
             LossWindows(jnp.asarray(windows, dtype=float), jnp.asarray(windows, dtype=float)),
             jnp.asarray([seed for _, _, seed in items], dtype=jnp.uint32), PAPER_VEHICLE, PAPER_VEHICLE,
             jnp.asarray(dt, dtype=float), options=options_r,
@@ -147,6 +143,8 @@ def loss_figure(cfg: TuningConfig, history: list, path: Path) -> Path:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from quadjax.plots import save_figure
+
     steps = np.asarray([r["step"] for r in history])
     loss = np.asarray([np.nan if r["loss"] is None else r["loss"] for r in history], float)
     val_steps = np.asarray([r["step"] for r in history if r.get("val_loss") is not None])
@@ -178,8 +176,7 @@ def loss_figure(cfg: TuningConfig, history: list, path: Path) -> Path:
     bottom.grid(True, alpha=0.3)
     bottom.legend(fontsize=7, ncol=3)
     figure.tight_layout()
-    figure.savefig(path, format="png")
-    return path
+    return save_figure(figure, path)
 
 
 def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, random_search: dict | None = None) -> dict:
@@ -252,12 +249,8 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
                 headline[s]["random_search_diverged"] = rs["diverged_fraction"]
 
     # heldout.csv
-    buffer = io.StringIO()
     keys = list(rows[0]) if rows else []
-    writer = csv.DictWriter(buffer, fieldnames=keys)
-    writer.writeheader()
-    writer.writerows(rows)
-    (out / "heldout.csv").write_text(buffer.getvalue())
+    write_csv(out / "heldout.csv", keys, [[r[k] for k in keys] for r in rows])
 
     summary = {
         "name": cfg.name, "steps": result.steps, "best_step": result.best_step, "best_validation_loss": result.best_val,
@@ -271,10 +264,10 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
     }
     if random_search is not None:
         summary["random_search"] = {k: v for k, v in random_search.items() if k not in ("gains", "u")}
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
 
     text = markdown(cfg, result, rows, headline, figures, eval_seconds, random_search)
-    (out / "report.md").write_text(text)
+    atomic_write_text(out / "report.md", text)
     log(f"report: {out / 'report.md'} and {len(figures)} figures ({eval_seconds:.0f} s of evaluation)")
     return {"report": out / "report.md", "summary": out / "summary.json", "heldout": out / "heldout.csv",
             "figures": figures}
