@@ -1,3 +1,5 @@
+"""``python -m quadjax ...``: the same as the ``quadjax`` command (``quadjax.cli``)."""
+
 import sys
 
 from quadjax.cli import main

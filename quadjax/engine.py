@@ -1,4 +1,4 @@
-"""The batch engine of sweeps and Monte Carlo studies: chunked, sharded, resumable, with progress.
+"""The batch engine of sweeps and Monte Carlo studies: N rollouts in chunks, sharded, resumable, with progress.
 
 A job is N independent rollouts, described lazily by ``make_inputs(indices)``. The engine
 
@@ -7,11 +7,11 @@ A job is N independent rollouts, described lazily by ``make_inputs(indices)``. T
   recompiles across chunks;
 - shards each chunk's batch axis over all local devices (``jax.sharding.Mesh`` + ``NamedSharding``);
   under JAX's multi-process runtime the processes take the chunks round-robin and share the folder;
-- writes each finished chunk atomically (temporary file, then ``os.replace``) into
-  ``DIR/chunks/``, with a manifest that stores the job's hash, so that ``resume`` skips finished
-  chunks and a folder made by another job is refused;
-- prints progress (rollouts done, rollout-steps per second, ETA) and, on Ctrl-C, stops after
-  saying how to resume.
+- checks the output folder before anything compiles and writes each finished chunk atomically
+  (``quadjax.io``) into ``DIR/chunks/``, with a manifest that stores the job's hash, so that
+  ``resume`` skips finished chunks and a folder made by another job is refused;
+- prints progress (tqdm: rollouts done, rollout-steps per second, ETA) and, on Ctrl-C or a failed
+  write (``FilesystemError``, e.g. a full disk), stops after saying how to resume.
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm import tqdm
 
 from quadjax.errors import ConfigError, FilesystemError
 from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
@@ -112,35 +113,54 @@ def initialize_distributed(coordinator: str | None = None, num_processes: int | 
 
 
 class Progress:
-    """One status line: rollouts done of total, rollout-steps per second, ETA."""
+    """One status line, drawn by tqdm: rollouts done of total, rollout-steps per second, ETA.
+
+    The rate and the ETA count from ``restart`` (after the first chunk), so the compilation is
+    left out of both; ``every`` is the least time between redraws, in s.
+    """
 
     def __init__(self, total: int, steps_per_rollout: int, done: int = 0, stream=sys.stderr, every: float = 0.5):
         self.total, self.steps, self.stream, self.every = total, steps_per_rollout, stream, every
-        self.start_done, self.done = done, done
-        self.start = self.last = time.perf_counter()
+        self.done = done
+        self.bar = self._open(done)
+
+    def _open(self, done: int):
+        return _Bar(total=self.total, initial=done, file=self.stream, mininterval=self.every, smoothing=0, ascii=".#",
+                    bar_format="[{bar:30}] {n}/{total} rollouts{speed}", steps=self.steps, leave=True)
 
     def restart(self, done: int) -> None:
         """Measure the rate from here (call after the first chunk, so compile time is left out)."""
-        self.start_done, self.start = done, time.perf_counter()
+        self.bar.leave = False  # the new bar takes this line
+        self.bar.close()
+        self.bar = self._open(done)
 
     def update(self, done: int, final: bool = False) -> None:
+        self.bar.update(done - self.done)
         self.done = done
-        now = time.perf_counter()
-        if not final and now - self.last < self.every:
-            return
-        self.last = now
-        elapsed = now - self.start
-        rate = (done - self.start_done) / elapsed if elapsed > 0 else 0.0
-        eta = (self.total - done) / rate if rate > 0 else math.inf
-        width = 30
-        filled = int(width * done / max(self.total, 1))
-        line = (
-            f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{self.total} rollouts"
-            f" | {rate * self.steps / 1e6:.2f} M rollout-steps/s | ETA {eta:.0f} s" if math.isfinite(eta) else
-            f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{self.total} rollouts"
-        )
-        self.stream.write(line + ("\n" if final else ""))
-        self.stream.flush()
+        if final:
+            self.close()
+
+    def close(self) -> None:
+        """Draw the last state and end the line."""
+        self.bar.close()
+
+
+class _Bar(tqdm):
+    """tqdm with a ``{speed}`` field, `` | R M rollout-steps/s | ETA E s`` once a rate is measured (the
+    tqdm README's way to add a field: extend ``format_dict``)."""
+
+    monitor_interval = 0  # no monitor thread: the line is redrawn on updates only
+
+    def __init__(self, *args, steps: int = 1, **kwargs):
+        self.steps = steps
+        super().__init__(*args, **kwargs)
+
+    @property
+    def format_dict(self):
+        d = super().format_dict
+        rate = (d["n"] - d["initial"]) / d["elapsed"] if d["elapsed"] > 0 else 0.0
+        d["speed"] = f" | {rate * self.steps / 1e6:.2f} M rollout-steps/s | ETA {(d['total'] - d['n']) / rate:.0f} s" if rate > 0 else ""
+        return d
 
 
 def _save_chunk(path: Path, arrays: dict) -> None:
@@ -287,12 +307,12 @@ def run_job(job: Job, out_dir, *, memory_budget_mb: float = DEFAULT_MEMORY_BUDGE
                     bar.restart(done)
     except KeyboardInterrupt:
         if bar:
-            stream.write("\n")
+            bar.close()
         stream.write(f"interrupted: {done} of {total} rollouts are saved in {out}/chunks; resume with {resume_hint or '--resume'}\n")
         raise Interrupted() from None
     except FilesystemError as exc:  # disk full, say: the finished chunks stay, a resume completes the job
         if bar:
-            stream.write("\n")
+            bar.close()
         raise exc.with_hint(f"{done} of {total} rollouts are saved in {out}/chunks; free space, then resume with {resume_hint or '--resume'}")
     if bar:
         bar.update(done, final=True)

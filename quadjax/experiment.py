@@ -11,9 +11,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from quadjax.disturbances import AXES
 from quadjax.errors import FilesystemError
 
-AXES = ("x", "y", "z", "phi", "theta", "psi")
 TRAJECTORY_HEADER = (
     ["time", *AXES, *(f"{n}_dot" for n in AXES), "x_d", "y_d", "z_d", "psi_d", "phi_cmd", "theta_cmd"]
     + [f"D_hat_{n}" for n in AXES] + [f"D_{n}" for n in AXES] + ["U1", "U2", "U3", "U4"]

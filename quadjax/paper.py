@@ -1,4 +1,4 @@
-"""The paper's published numbers, and the runs that reproduce its experiments.
+"""The paper's published numbers, and the runs that reproduce its experiments (``quadjax reproduce``, ``main``).
 
 ``reproduce`` runs Table III (hover, five disturbance groups on D_x, four controllers), Table IV
 (response time and overshoot of the hover step, max x error on the ellipse with d6) and the

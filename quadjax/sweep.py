@@ -1,6 +1,8 @@
-"""Gain-grid sweeps: a TOML config -> gain points x controllers x scenarios x seeds -> tidy tables and plots.
+"""Gain sweeps: a TOML config -> gain points x controllers x scenarios x seeds -> tidy tables and plots.
 
-    quadjax sweep configs/sweeps/NAME.toml [--out DIR] [--resume]
+    quadjax sweep configs/sweeps/NAME.toml [--out DIR] [--resume]      (``main`` is the subcommand's runner)
+
+Gain points are a grid, or random / Latin-hypercube / Sobol samples of ranges.
 
 The rollouts run through ``quadjax.engine`` (chunked, sharded, resumable). Results in DIR:
 
@@ -8,8 +10,9 @@ The rollouts run through ``quadjax.engine`` (chunked, sharded, resumable). Resul
   the kept metrics and ``diverged``;
 - ``aggregate.csv``: one row per (controller, scenario, gain point): mean, median, p95 and worst
   of each kept metric over the non-diverged seeds, and the divergence rate;
-- ``best.csv`` and ``best_gains_<controller>.toml``: the best gain points by the objective
-  (a gains file that ``quadjax simulate`` and ``quadjax reproduce --gains`` accept);
+- ``best.csv`` and ``best_gains_<controller>.toml``: the best gain points by the objective, among
+  the points that never diverged (``best_scores``; a gains file that ``quadjax simulate`` and
+  ``quadjax reproduce --gains`` accept);
 - ``heatmap_*.png`` (a metric over two varied gains) and ``slice_*.png`` (a metric against one
   gain, median with the 5-95 % spread over seeds).
 """

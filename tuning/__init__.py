@@ -7,7 +7,8 @@
 - ``tuning.config``: TOML parsing and validation (``ConfigError`` naming the key, before any compile);
 - ``tuning.job``: the optax loop with minibatches, validation, early stopping, checkpoints and resume,
   and the random-search baseline;
-- ``tuning.report``: held-out before/after evaluation, markdown and figures.
+- ``tuning.report``: held-out before/after evaluation, markdown and figures;
+- ``tuning.cli``: the ``tune`` subcommand's arguments and runner (``quadjax tune``, ``python -m tuning``).
 
 See docs/tuning.md for the design, the benchmark and what the tuner learned.
 """

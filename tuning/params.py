@@ -23,10 +23,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.control import Gains
+from quadjax.disturbances import AXES  # noqa: F401 (tuning.config imports it from here)
 
 TUNABLE = ("c_i", "c_next", "lambda_i", "lambda_next", "gamma", "beta", "epsilon", "k")
 """Gain families that may be tuned (``delta``, the boundary layer of eq. (20), stays fixed)."""
-AXES = ("x", "y", "z", "phi", "theta", "psi")
 TRANSFORMS = ("log", "linear")
 
 

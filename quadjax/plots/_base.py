@@ -11,6 +11,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
+from quadjax.disturbances import AXES
 from quadjax.io import atomic_write_bytes
 from quadjax.simulate import TrajectorySample
 
@@ -18,7 +19,7 @@ DPI = 120
 REFERENCE_COLOR = "black"
 COLORS = {"AIBC": "green", "IAIBC": "magenta", "IAIIBC": "blue", "IAIBSMC": "red"}
 _EXTRA_COLORS = ("tab:orange", "tab:brown", "tab:cyan", "tab:olive", "tab:purple", "tab:gray", "tab:pink")
-AXIS_NAMES = ("x", "y", "z", "phi", "theta", "psi")
+AXIS_NAMES = AXES  # x, y, z, phi, theta, psi
 _AXIS_LABELS = ("x", "y", "z", r"\phi", r"\theta", r"\psi")
 # D enters eq. (4) as an acceleration: m/s^2 on the positions, rad/s^2 on the angles.
 _DISTURBANCE_UNITS = ("m/s²",) * 3 + ("rad/s²",) * 3
