@@ -148,7 +148,8 @@ def benchmark_job(args) -> dict:
     import numpy as np
 
     from tuning.config import load_tuning
-    from tuning.job import Problem, random_search, run
+    from tuning.job import Problem, run
+    from tuning.search import random_search
     from tuning.report import write_report
 
     cfg = load_tuning(args.config)

@@ -8,7 +8,6 @@ Compilation dominates the cost of these tests (a rollout compiles in a few secon
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

@@ -11,7 +11,8 @@ import pytest
 
 from quadjax.config import ConfigError, load_gains_file
 from tuning.config import parse_tuning
-from tuning.job import CHECKPOINT, Problem, batch_seeds, random_search, run
+from tuning.job import CHECKPOINT, Problem, batch_seeds, run
+from tuning.search import random_search
 from tuning_helpers import tiny_table
 
 quiet = lambda *args: None
