@@ -246,7 +246,23 @@ def test_montecarlo_on_a_full_disk_then_resume(tmp_path, disk, capsys):
     assert (out / "summary.md").is_file() and (out / "trials.csv").read_bytes() == first and leftovers(out) == []
 
 
-def test_tune_on_a_full_disk_then_resume(tmp_path, disk, capsys):
+@pytest.fixture
+def cheap_problem(monkeypatch):
+    """``tuning.job.Problem`` with a quadratic loss instead of rollouts: the tune test is about files, not physics."""
+    import jax.numpy as jnp
+
+    import tuning.job
+
+    class Cheap(tuning.job.Problem):
+        def __init__(self, cfg, *args, **kwargs):
+            super().__init__(cfg, *args, **kwargs)
+            self.value_and_grad = lambda u, seeds: ((jnp.sum(u**2), {"diverged": jnp.zeros(len(seeds), bool)}), 2 * u)
+            self.evaluate = lambda u, seeds: (jnp.sum(u**2), {})
+
+    monkeypatch.setattr(tuning.job, "Problem", Cheap)
+
+
+def test_tune_on_a_full_disk_then_resume(tmp_path, disk, capsys, cheap_problem):
     config = tune_config(tmp_path / "tiny.toml", optimizer={"steps": 2}, checkpoint={"every": 1})
     out = tmp_path / "out"
     disk.fill("history.csv")
