@@ -33,6 +33,7 @@ from quadjax.disturbances import has_noise, noise_period
 from quadjax.integrate import INTEGRATORS, packing
 from quadjax.params import Vehicle
 from quadjax.rollout import SimulationOptions, Timing, TrajectorySample, make_timing  # noqa: F401  (public names)
+from quadjax.tree import broadcast
 
 # Rollouts simulated together in one time loop. Each step runs a few hundred fused loops over
 # the batch, each reading a few of the ~300 per-rollout arrays of the step; batches of ~1000
@@ -177,12 +178,6 @@ def params(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: 
 def keys(seeds) -> jax.Array:
     """One ``jax.random`` key per integer seed (uint32)."""
     return jax.vmap(jax.random.key)(jnp.asarray(seeds, dtype=jnp.uint32))
-
-
-def broadcast(tree, n: int):
-    """Every leaf of ``tree`` (floats where they are Python numbers) with a new leading axis of size n."""
-    as_array = lambda x: jnp.asarray(x, dtype=float) if isinstance(x, (int, float)) else jnp.asarray(x)
-    return jax.tree_util.tree_map(lambda x: jnp.broadcast_to(as_array(x), (n,) + jnp.shape(x)), tree)
 
 
 # --- public entry points ------------------------------------------------------------------------

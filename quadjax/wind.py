@@ -147,8 +147,10 @@ def gust_in_world(gust_uvw: jnp.ndarray, heading: jnp.ndarray) -> jnp.ndarray:
 def simulate_filters(key: jax.Array, tc, n_steps: int, dt: float, n_runs: int = 1, hold: int = 1):
     """Unit-variance gusts (n_runs, n_steps, 3) from the same RK4-with-held-noise scheme the
     closed loop uses (one noise sample of variance 1 / (hold dt) per ``hold`` steps), started
-    from the stationary distribution (for tests and plots)."""
+    from the stationary distribution (for tests and plots), driven by the simulator's one time
+    loop, ``rollout.scan``."""
     from quadjax.integrate import rk4_step
+    from quadjax.rollout import SimulationOptions, scan
 
     tc = jnp.asarray(tc, dtype=float)
     dt = jnp.asarray(dt, dtype=float)
@@ -163,6 +165,6 @@ def simulate_filters(key: jax.Array, tc, n_steps: int, dt: float, n_runs: int = 
             new, _ = rk4_step(field, k * dt, state, dt)
             return new, filter_output(state, tc)
 
-        return jax.lax.scan(step, state0, jnp.arange(n_steps))[1]
+        return scan(step, state0, SimulationOptions(n_steps=n_steps, save_every=1))[1]
 
     return jax.jit(jax.vmap(one))(jax.random.split(key, n_runs))

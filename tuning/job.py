@@ -1,5 +1,5 @@
 """The tuning loop: optax on the reparametrised gains, minibatches of training seeds, validation,
-early stopping, atomic checkpoints and resume; and the random-search baseline.
+early stopping, atomic checkpoints and resume (the random-search baseline is ``tuning.search``).
 
     result = run(load_tuning("configs/tuning/iaibsmc_hover_d6.toml"), "out/tune/x")
 
@@ -21,10 +21,9 @@ a resumed job needs to reach the same result as an uninterrupted one.
 from __future__ import annotations
 
 import io
-import sys
 import json
 import math
-import os
+import sys
 import time
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -35,19 +34,17 @@ import numpy as np
 import optax
 
 from quadjax.config import load_scenario, vehicle_with_limits, write_gains_file
-from quadjax.errors import ConfigError
+from quadjax.errors import ConfigError, FilesystemError
+from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
 from quadjax.control import Gains
 from quadjax.params import PAPER_VEHICLE
+from quadjax.tree import stack
 
 from tuning.config import OptimizerConfig, TuningConfig
 from tuning.loss import LossWindows, batch_loss, loss_options
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
-
-
-def _stack(trees):
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
 
 
 # --- the problem: loss, gradient, evaluation -------------------------------------------------------
@@ -64,7 +61,7 @@ class Problem:
         self.vehicle = vehicle_with_limits(cfg.rotor_limits, vehicle)
         self.train_vehicle = self.vehicle if cfg.train_saturation else vehicle
         self.model = model
-        self.scenarios = _stack([load_scenario(n).scenario for n in cfg.scenario_names])
+        self.scenarios = stack([load_scenario(n).scenario for n in cfg.scenario_names])
         self.windows = LossWindows(jnp.asarray(cfg.mse_windows, dtype=float), jnp.asarray(cfg.max_error_windows, dtype=float))
         self.weights = jnp.asarray(cfg.scenario_weights, dtype=float)
         self.dt = jnp.asarray(cfg.dt, dtype=float)
@@ -139,21 +136,6 @@ def batch_seeds(cfg: TuningConfig, step: int) -> np.ndarray:
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write to a temporary file beside ``path``, flush it to disk, then rename over ``path``."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    atomic_write_bytes(path, text.encode())
 
 
 class State(NamedTuple):
@@ -264,7 +246,16 @@ def run(
     ckpt = out / CHECKPOINT
     if ckpt.exists() and not resume:
         raise ConfigError(f"{ckpt} exists: pass --resume to continue that job, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
+    check_output_folder(out)  # creatable and writable, before anything compiles
+    try:
+        return _run(cfg, out, resume=resume, log=log, on_step=on_step, problem=problem, report=report)
+    except FilesystemError as exc:  # the last checkpoint stays: a resume continues from it
+        raise exc.with_hint(f"the last checkpoint is kept in {out}; free space, then run the same command with --resume") from None
+
+
+def _run(cfg: TuningConfig, out: Path, *, resume: bool, log: Callable, on_step: Callable | None, problem: Problem | None,
+         report: bool | None) -> Result:
+    ckpt = out / CHECKPOINT
     optimizer = make_optimizer(cfg.optimizer)
     problem = problem or Problem(cfg)
     spec = cfg.spec
@@ -353,9 +344,7 @@ def write_outputs(cfg: TuningConfig, out: Path, state: State, tuned: Gains) -> d
     comment = (f"Tuned by `quadjax tune` ({cfg.name}): {cfg.description}\n"
                f"from {cfg.label}; best validation loss {state.best_val:.6g} at step {state.best_step} of {state.step}\n"
                f"tuned: " + ", ".join(f"{l} = {v:.6g}" for l, v in zip(cfg.spec.labels, values)))
-    tmp = out / "tuned_gains.toml.tmp"
-    write_gains_file(tmp, tuned, comment)
-    os.replace(tmp, gains_path)
+    write_gains_file(gains_path, tuned, comment)
     header = ["step", "loss", "val_loss", "grad_norm", "seconds", "skipped", "diverged", "lr", *cfg.spec.labels]
     lines = [",".join(header)]
     for row in state.history:
@@ -366,52 +355,6 @@ def write_outputs(cfg: TuningConfig, out: Path, state: State, tuned: Gains) -> d
     history_path = out / "history.csv"
     atomic_write_text(history_path, "\n".join(lines) + "\n")
     return {"gains": gains_path, "history": history_path, "checkpoint": out / CHECKPOINT}
-
-
-# --- the random-search baseline --------------------------------------------------------------------------
-
-
-def random_search(cfg: TuningConfig, n_candidates: int, n_validate: int, *, problem: Problem | None = None,
-                  seed: int = 0, chunk: int = 8, log: Callable = print) -> dict:
-    """Random search with a rollout budget like the gradient job's.
-
-    Candidate i (u uniform in the box [u(low), u(high)], i.e. log-uniform for log gains) is scored
-    on the minibatch of training seeds that the gradient job uses at step i; the best
-    ``n_validate`` candidates (and the initial gains, candidate 0) are then scored on the
-    validation seeds, and the best of those wins. Rollouts: n_candidates x batch + n_validate x
-    validation seeds, the same as ``n_candidates`` optimiser steps with ``n_validate``
-    validations.
-    """
-    problem = problem or Problem(cfg)
-    spec = cfg.spec
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(spec.lower()), np.asarray(spec.upper())
-    candidates = lo + (hi - lo) * rng.random((n_candidates, spec.size))
-    candidates[0] = np.asarray(spec.initial())
-    scores = np.empty(n_candidates)
-    started = time.perf_counter()
-    for first in range(0, n_candidates, chunk):
-        block = candidates[first:first + chunk]
-        if len(block) < chunk:  # pad the last block to the compiled shape
-            block = np.concatenate([block, np.repeat(block[-1:], chunk - len(block), axis=0)])
-        seeds = jnp.asarray(np.stack([batch_seeds(cfg, i) for i in range(first, first + chunk)]))
-        loss, _ = problem.evaluate_many(jnp.asarray(block), seeds)
-        block = block[:min(chunk, n_candidates - first)]
-        scores[first:first + len(block)] = np.asarray(loss)[:len(block)]
-        log(f"random search: {min(first + chunk, n_candidates)}/{n_candidates} candidates, best training loss "
-            f"{np.nanmin(np.where(np.isfinite(scores[:first + len(block)]), scores[:first + len(block)], np.inf)):.4e}")
-    finite = np.where(np.isfinite(scores), scores, np.inf)
-    top = np.argsort(finite)[:n_validate]
-    validation = jnp.asarray(cfg.validation_seeds, dtype=jnp.uint32)
-    many = jnp.broadcast_to(validation, (len(top), len(validation)))
-    val = np.asarray(problem.evaluate_many(jnp.asarray(candidates[top]), many)[0])
-    val = np.where(np.isfinite(val), val, np.inf)
-    best = top[int(np.argmin(val))]
-    return {
-        "u": candidates[best], "gains": problem.gains(jnp.asarray(candidates[best])), "train_loss": float(scores[best]),
-        "val_loss": float(np.min(val)), "index": int(best), "seconds": time.perf_counter() - started,
-        "rollouts": n_candidates * cfg.batch * len(cfg.scenario_names) + len(top) * len(cfg.validation_seeds) * len(cfg.scenario_names),
-    }
 
 
 def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None = None, log: Callable = print) -> Result:

@@ -41,6 +41,7 @@ from quadjax.closed_loop import Scenario
 from quadjax.control import Gains
 from quadjax.metrics import Accumulator, MetricWindows, _in_window
 from quadjax.rollout import SimulationOptions
+from quadjax.tree import broadcast
 
 GRADIENT_MODES = ("forward", "reverse")
 TERM_NAMES = ("mse", "max_error", "effort", "tilt", "actuator", "divergence")
@@ -209,7 +210,7 @@ def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     if not isinstance(options.metrics, LossTerms):
         raise ValueError(f"options.metrics must be a tuning.loss.LossTerms, got {options.metrics!r}")
     n = jnp.shape(seeds)[0]
-    p = simulate.params(gains, scenarios, seeds, simulate.broadcast(vehicle, n), simulate.broadcast(model, n),
+    p = simulate.params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n),
                         _metric_windows(windows), options)
     per, trajectory = simulate.run(p, jnp.asarray(dt, jnp.result_type(float)), options)
     per = with_objective(per, options.metrics, options.n_steps * jnp.asarray(dt, jnp.result_type(float)))
@@ -222,7 +223,7 @@ def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seed
     C = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     S = seeds.shape[0]
     per_scenario = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), tree)
-    flat = flat_rollouts(simulate.broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), jnp.tile(seeds, C),
+    flat = flat_rollouts(broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), jnp.tile(seeds, C),
                          vehicle, model, dt, options)
     return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (C, S) + x.shape[1:]), flat)
 
