@@ -50,12 +50,14 @@ import numpy as np
 from quadjax import __version__, wind
 from quadjax.closed_loop import Scenario
 from quadjax.config import (
-    COLUMNS, CONTROLLERS, PART_KINDS, ConfigError, check_keys, default_save_every, gains_to_table, load_preset, load_scenario, load_toml,
-    n_steps_for, parse_controller_options, parse_metrics, read_bool, read_choice, read_int, read_number, scenario_names,
+    FLOAT_MAX, MAX_SEED, PART_KINDS, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top,
+    default_save_every, gains_to_table, hold_steps, is_finite, load_preset, load_scenario, load_toml, parse_controller,
+    parse_integration, parse_limits, parse_memory, parse_metrics, parse_options, parse_output, parse_scenarios, read_bool,
+    read_choice, read_int, read_names, read_number, read_vector, show,
 )
 from quadjax.disturbances import AXES, Disturbance
 from quadjax.effects import EffectOptions, Effects
-from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, atomic_write_text, run_job
+from quadjax.engine import Job, atomic_write_text, run_job
 from quadjax.metrics import METRIC_NAMES
 from quadjax.params import PAPER_VEHICLE, Vehicle
 from quadjax.simulate import SimulationOptions, make_timing
@@ -75,9 +77,10 @@ INTENSITIES = {
 METRICS = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
 STATISTICS = ("mean", "median", "p95", "p99", "worst", "cvar95")
 Z95 = 1.959963984540054
-STUDY_KEYS = ("kind", "controllers", "column", "scenario", "trials", "seed", "integration", "options", "metrics",
+MAX_LEVELS = 10_000  # intensity levels of one study
+STUDY_KEYS = ("kind", "controller", "scenario", "sampling", "integration", "options", "limits", "metrics",
               "uncertainty", "disturbance", "wind", "sensors", "actuators", "failure", "intensity", "output", "plots", "memory")
-NOT_HASHED = ("memory", "failure", "plots")  # they do not change a single rollout
+NOT_HASHED = ("memory", "failure", "plots", "output")  # they do not change a single rollout
 PART_FIELDS = {  # config field of a disturbance part -> Disturbance field
     "pulse": {"amplitude": "pulse_amplitude", "start": "pulse_start", "width": "pulse_width"},
     "step": {"amplitude": "step_amplitude", "time": "step_time"},
@@ -146,7 +149,7 @@ def truncated_normal_std(k: float = TRUNCATION) -> float:
 
 
 def _is_number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return is_finite(v)  # NaN, inf and beyond float32 refused (quadjax.config.readers)
 
 
 def read_random(table: dict, key: str, where: str, default: Random | None = None, *, minimum=None, maximum=None,
@@ -168,7 +171,7 @@ def read_random(table: dict, key: str, where: str, default: Random | None = None
         if dist not in DISTRIBUTIONS:
             raise ConfigError(f"{name}: unknown distribution {dist!r}; allowed: uniform = [low, high], normal = [mean, std]")
         if not (isinstance(params, list) and len(params) == 2 and all(_is_number(p) for p in params)):
-            raise ConfigError(f"{name}.{dist} must be a list of two finite numbers; got {params!r}")
+            raise ConfigError(f"{name}.{dist} must be a list of two finite numbers (|x| <= {FLOAT_MAX:g}); got {show(params)}")
         a, b = float(params[0]), float(params[1])
         if dist == "uniform" and a > b:
             raise ConfigError(f"{name}.uniform: low ({a}) must be <= high ({b})")
@@ -176,7 +179,7 @@ def read_random(table: dict, key: str, where: str, default: Random | None = None
             raise ConfigError(f"{name}.normal: std must be >= 0; got {b}")
         rv = Random(dist, a, b)
     else:
-        raise ConfigError(f"{name} must be a number, {{uniform = [low, high]}} or {{normal = [mean, std]}}; got {value!r}")
+        raise ConfigError(f"{name} must be a finite number (|x| <= {FLOAT_MAX:g}), {{uniform = [low, high]}} or {{normal = [mean, std]}}; got {show(value)}")
     reach = f"can reach {rv.low:g}" if rv.kind != "fixed" else f"is {rv.a:g}"
     if minimum is not None and (rv.low <= minimum if strict_minimum else rv.low < minimum):
         raise ConfigError(f"{name} {reach}; it must stay {'>' if strict_minimum else '>='} {minimum:g}"
@@ -293,6 +296,7 @@ class Study:
     memory_budget_mb: float
     ecdf_metrics: tuple
     identity: dict
+    output_dir: Path = Path("out/montecarlo")  # output.dir; the command's --out overrides it
 
     @property
     def options(self) -> SimulationOptions:
@@ -337,8 +341,6 @@ def _parse_uncertainty(table: dict) -> tuple:
         spreads.append((name, Spread(distribution, percent)))
     initial = check_keys(table.get("initial", {}), ("distribution", "position", "velocity"), f"{where}.initial")
     init_dist = read_choice(initial, "distribution", f"{where}.initial", DISTRIBUTIONS, "normal")
-    from quadjax.config import read_vector
-
     position = read_vector(initial, "position", f"{where}.initial", 6, (0.0,) * 6, nonnegative=True)
     velocity = read_vector(initial, "velocity", f"{where}.initial", 6, (0.0,) * 6, nonnegative=True)
     return tuple(spreads), (init_dist, position, velocity)
@@ -391,35 +393,31 @@ def _parse_wind(table: dict, dt: float) -> WindSpec:
 
 
 def _hold_steps(table: dict, where: str, default: float, dt: float) -> int:
-    """A sample-and-hold time (s) as a whole number >= 1 of steps."""
-    hold = read_number(table, "noise_hold", where, default, positive=True)
-    steps = round(hold / dt)
-    if steps < 1 or abs(hold / dt - steps) > 1e-6 * max(steps, 1):
-        raise ConfigError(f"{where}.noise_hold ({hold} s) must be a whole number >= 1 of steps integration.dt ({dt} s)")
-    return steps
+    """A sample-and-hold time (s) as a whole number >= 1 of steps (the one rule: ``readers.hold_steps``)."""
+    return hold_steps(read_number(table, "noise_hold", where, default, positive=True), dt, f"{where}.noise_hold")
 
 
 def _parse_sensors(table: dict, dt: float) -> SensorSpec:
     where = "sensors"
     check_keys(table, (*SENSOR_KEYS, "delay_steps", "noise_hold"), where)
     stds = [read_number(table, k, where, 0.0, nonnegative=True) for k in SENSOR_KEYS]
-    delay = read_int(table, "delay_steps", where, 0, minimum=0, maximum=10_000)
+    delay = read_int(table, "delay_steps", where, 0, minimum=0, maximum=10_000, what="(steps of delay)")
     return SensorSpec(tuple(np.repeat(stds, 3).tolist()), delay, _hold_steps(table, where, dt, dt))
 
 
-def _parse_actuators(table: dict, dt: float) -> ActuatorSpec:
+def _parse_actuators(table: dict, dt: float, rotor_speed: tuple | None) -> ActuatorSpec:
+    """``[actuators]`` (motor lag, fault) with the rotor-speed range of ``[limits]`` (None: no saturation)."""
     where = "actuators"
-    check_keys(table, ("saturation", "rotor_speed_min", "rotor_speed_max", "motor_time_constant", "fault"), where)
-    saturation = read_bool(table, "saturation", where, True)
-    speed_min = read_number(table, "rotor_speed_min", where, 0.0, nonnegative=True)
-    speed_max = read_number(table, "rotor_speed_max", where, 3000.0, positive=True)
-    if speed_min >= speed_max:
-        raise ConfigError(f"actuators.rotor_speed_min ({speed_min}) must be < actuators.rotor_speed_max ({speed_max})")
+    moved = {"saturation": "rotor saturation is on when [limits] gives rotor_speed_min or rotor_speed_max; delete it",
+             "rotor_speed_min": "use limits.rotor_speed_min", "rotor_speed_max": "use limits.rotor_speed_max"}
+    check_keys(table, ("motor_time_constant", "fault"), where, moved=moved)
+    saturation = rotor_speed is not None
+    speed_min, speed_max = rotor_speed if saturation else (0.0, 3000.0)
     tau = read_number(table, "motor_time_constant", where, 0.0, nonnegative=True)
     if 0 < tau < 2 * dt:  # RK4 is stable for dt / tau below about 2.8; keep a margin
         raise ConfigError(f"actuators.motor_time_constant ({tau} s) must be 0 (no lag) or >= 2 dt ({2 * dt:g} s) for the RK4 step")
     fault = check_keys(table.get("fault", {}), ("rotor", "efficiency_loss", "time"), f"{where}.fault")
-    rotor = read_int(fault, "rotor", f"{where}.fault", 1, minimum=1, maximum=4)
+    rotor = read_int(fault, "rotor", f"{where}.fault", 1, minimum=1, maximum=4, what="(rotors 1 to 4)")
     loss = read_random(fault, "efficiency_loss", f"{where}.fault", Random("fixed", 0.0), minimum=0.0, maximum=1.0)
     time = read_number(fault, "time", f"{where}.fault", 0.0, nonnegative=True)
     return ActuatorSpec(saturation, speed_min, speed_max, tau, rotor - 1, loss, time)
@@ -428,10 +426,10 @@ def _parse_actuators(table: dict, dt: float) -> ActuatorSpec:
 def _parse_failure(table: dict) -> FailureRule:
     where = "failure"
     check_keys(table, ("diverged", "tilt_deg", "above"), where)
-    tilt = read_number(table, "tilt_deg", where, positive=True) if "tilt_deg" in table else None
+    tilt = read_number(table, "tilt_deg", where, positive=True, maximum=180.0, what=" deg") if "tilt_deg" in table else None
     above = table.get("above", {})
     if not isinstance(above, dict):
-        raise ConfigError("failure.above must be a table of metric = bound (e.g. max_error_x = 0.5)")
+        raise ConfigError(f"failure.above must be a table of metric = bound (e.g. max_error_x = 0.5), got {show(above)}")
     rules = []
     for metric in above:
         if metric not in METRICS:
@@ -449,8 +447,8 @@ def _parse_levels(table: dict, spreads: tuple) -> tuple[str, tuple]:
         raise ConfigError("intensity needs exactly one of values = [...] or linspace = [min, max, n]")
     if given[0] == "values":
         values = table["values"]
-        if not isinstance(values, list) or not values:
-            raise ConfigError(f"intensity.values must be a non-empty list of numbers (an empty grid is not allowed); got {values!r}")
+        if not isinstance(values, list) or not values or len(values) > MAX_LEVELS:
+            raise ConfigError(f"intensity.values must be a list of 1 to {MAX_LEVELS} numbers (intensity levels; an empty grid is not allowed); got {show(values)}")
         if not all(_is_number(v) for v in values):
             raise ConfigError(f"intensity.values must hold finite numbers only; got {values!r}")
         levels = tuple(float(v) for v in values)
@@ -460,8 +458,8 @@ def _parse_levels(table: dict, spreads: tuple) -> tuple[str, tuple]:
         if not (isinstance(spec, list) and len(spec) == 3 and all(_is_number(v) for v in spec)):
             raise ConfigError(f"intensity.linspace must be [min, max, n]; got {spec!r}")
         low, high, n = spec
-        if not float(n).is_integer() or n < 1:
-            raise ConfigError(f"intensity.linspace: n must be an integer >= 1 (an empty grid is not allowed); got {n!r}")
+        if not float(n).is_integer() or not 1 <= n <= MAX_LEVELS:
+            raise ConfigError(f"intensity.linspace: n must be an integer in [1, {MAX_LEVELS}] (intensity levels; an empty grid is not allowed); got {show(n)}")
         if low > high:
             raise ConfigError(f"intensity.linspace: min ({low}) must be <= max ({high})")
         levels = tuple(float(v) for v in np.linspace(low, high, int(n)))
@@ -480,33 +478,32 @@ def _parse_levels(table: dict, spreads: tuple) -> tuple[str, tuple]:
     return parameter, tuple(sorted(levels))
 
 
-def parse_study(table: dict, base_dir: Path = Path(".")) -> Study:
-    """Validate a study config (nothing is traced or compiled here)."""
-    check_keys(table, STUDY_KEYS, "", required=("controllers", "scenario"))
+def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | None = None, name: str = "study") -> Study:
+    """Validate a study config (nothing is traced or compiled here); sized before any trial is drawn."""
+    check_top(table, STUDY_KEYS, "study", required=("controller", "scenario"))
     kind = read_choice(table, "kind", "", KINDS, "distribution")
-    controllers = table["controllers"]
-    if not isinstance(controllers, list) or not controllers or any(c not in CONTROLLERS for c in controllers) or len(set(controllers)) != len(controllers):
-        raise ConfigError(f"controllers must be a non-empty list of distinct names from {', '.join(CONTROLLERS)}; got {controllers!r}")
-    column = read_choice(table, "column", "", COLUMNS, "hover")
-    scenario = table["scenario"]
-    if not isinstance(scenario, str) or scenario not in scenario_names():
-        raise ConfigError(f"scenario must be one of {', '.join(scenario_names())}; got {scenario!r}")
-    spec = load_scenario(scenario)
-    trials = read_int(table, "trials", "", 100, minimum=1, maximum=10_000_000)
-    seed = read_int(table, "seed", "", 0, maximum=2**32 - 1)
+    memory = parse_memory(table, "study", max_rollouts)
+    ctrl = parse_controller(table, "study", base_dir)
+    controllers, column = ctrl.labels, ctrl.column
+    (spec,) = parse_scenarios(table, "study")
+    scenario = spec.name
+    sampling = check_keys(table.get("sampling", {}), ("trials", "seed"), "sampling", moved={
+        "method": "a study draws every trial at random; sampling.method applies to sweeps",
+        "budget": "use sampling.trials (trials per controller and intensity)"})
+    trials = read_int(sampling, "trials", "sampling", 100, minimum=1, maximum=memory.max_rollouts, what="(memory.max_rollouts)")
+    seed = read_int(sampling, "seed", "sampling", 0, maximum=MAX_SEED, what="(seeds are uint32)")
 
-    integ = check_keys(table.get("integration", {}), ("dt", "horizon"), "integration")
-    dt = read_number(integ, "dt", "integration", 1e-3, positive=True)
-    horizon = read_number(integ, "horizon", "integration", spec.horizon, positive=True)
-    n_steps = n_steps_for(horizon, dt)
-    windows, step_axis = parse_metrics(table.get("metrics", {}), spec.metrics, horizon, dt=dt)
-    controller_options = parse_controller_options(table.get("options", {}))
+    integ = parse_integration(table, "study", spec.horizon)
+    dt, horizon, n_steps = integ.dt, integ.horizon, integ.n_steps
+    check_scenario_holds([spec], dt)
+    windows, step_axis = parse_metrics(table, spec.metrics, horizon, dt=dt)
+    controller_options, rotor_speed = apply_limits(parse_options(table), parse_limits(table), plant=True)
 
     spreads, initial = _parse_uncertainty(table.get("uncertainty", {}))
     parts = _parse_parts(table.get("disturbance", []))
     wind_spec = _parse_wind(table["wind"], dt) if "wind" in table else None
     sensors = _parse_sensors(table["sensors"], dt) if "sensors" in table else None
-    actuators = _parse_actuators(table["actuators"], dt) if "actuators" in table else None
+    actuators = _parse_actuators(table.get("actuators", {}), dt, rotor_speed) if "actuators" in table or rotor_speed else None
     failure = _parse_failure(table.get("failure", {}))
 
     intensity, levels = None, (math.nan,)
@@ -514,14 +511,18 @@ def parse_study(table: dict, base_dir: Path = Path(".")) -> Study:
         if "intensity" not in table:
             raise ConfigError("missing key 'intensity' (kind = \"intensity\" sweeps one intensity: parameter = wind | delay | efficiency_loss | spread, values = [...])")
         intensity, levels = _parse_levels(table["intensity"], spreads)
+        check_size(len(controllers) * len(levels) * trials, memory,
+                   f"controllers x intensity levels x sampling.trials = {len(controllers)} x {len(levels)} x {trials:,}")
         if intensity == "wind" and wind_spec is None:
             wind_spec = _parse_wind({}, dt)
         if intensity == "delay" and sensors is None:
             sensors = SensorSpec((0.0,) * 12, 0)
         if intensity == "efficiency_loss" and actuators is None:
-            actuators = _parse_actuators({"saturation": False}, dt)
+            actuators = _parse_actuators({}, dt, None)
     elif "intensity" in table:
         raise ConfigError("intensity applies to kind = \"intensity\" only (this study's kind is \"distribution\")")
+    else:
+        check_size(len(controllers) * trials, memory, f"controllers x sampling.trials = {len(controllers)} x {trials:,}")
 
     if wind_spec is not None:  # the fastest Dryden filter must be resolved by the step
         top = max(levels) * wind.KNOT if intensity == "wind" else wind_spec.w20
@@ -541,31 +542,30 @@ def parse_study(table: dict, base_dir: Path = Path(".")) -> Study:
         sensor_hold=sensors.hold if sensors else 1,
     )
 
-    output = check_keys(table.get("output", {}), ("envelope_points",), "output")
-    points = read_int(output, "envelope_points", "output", 200 if kind == "distribution" else 0, minimum=0, maximum=n_steps)
+    output_dir = parse_output(table, f"out/montecarlo/{name}")
+    plots = check_keys(table.get("plots", {}), ("ecdf", "envelope_points"), "plots")
+    points = read_int(plots, "envelope_points", "plots", 200 if kind == "distribution" else 0, minimum=0, maximum=n_steps,
+                      what="(the number of steps)")
     save_every = default_save_every(n_steps, points) if points else 0
-    plots = check_keys(table.get("plots", {}), ("ecdf",), "plots")
-    ecdf = plots.get("ecdf", ["mse_x", "max_error_x"])
-    if not isinstance(ecdf, list) or any(m not in METRICS for m in ecdf):
-        raise ConfigError(f"plots.ecdf must be a list of metrics from {', '.join(METRICS)}; got {ecdf!r}")
-    memory = check_keys(table.get("memory", {}), ("budget_mb",), "memory")
-    budget = read_number(memory, "budget_mb", "memory", float(DEFAULT_MEMORY_BUDGET_MB), positive=True)
+    ecdf = read_names(plots, "ecdf", "plots", METRICS, ("mse_x", "max_error_x"), what="metrics")
+    budget = memory.budget_mb
     return Study(
         kind=kind, controllers=tuple(controllers), column=column, scenario=scenario, trials=trials, seed=seed,
         uncertainty=spreads, initial=initial, parts=parts, wind=wind_spec, sensors=sensors, actuators=actuators,
         failure=failure, intensity=intensity, levels=levels, timing=make_timing(dt, **windows, horizon=horizon),
         n_steps=n_steps, save_every=save_every, step_axis=step_axis, controller_options=controller_options,
-        effect_options=effect_options, memory_budget_mb=budget, ecdf_metrics=tuple(ecdf),
+        effect_options=effect_options, memory_budget_mb=budget, ecdf_metrics=tuple(ecdf), output_dir=output_dir,
         identity={"config": {k: v for k, v in table.items() if k not in NOT_HASHED}, "quadjax": __version__, "job": "montecarlo",
+                  "save_every": save_every,  # from plots.envelope_points: it changes the stored trajectories
                   # what the names stand for, so that an edited preset or scenario file makes a different job
                   "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers},
                   "scenario": [spec.horizon, spec.metrics, jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), spec.scenario)]},
     )
 
 
-def load_study(path) -> Study:
+def load_study(path, max_rollouts: int | None = None) -> Study:
     path = Path(path)
-    return parse_study(load_toml(path), path.parent)
+    return parse_study(load_toml(path), path.parent, max_rollouts, path.stem)
 
 
 # --- drawing the trials ------------------------------------------------------------------------
@@ -986,8 +986,9 @@ def run(study: Study, out_dir, *, resume: bool = False, progress: bool = True, r
     return write_results(study, results, out, trials)
 
 
-def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = True) -> tuple[dict, Analysis | None]:
+def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = True,
+              max_rollouts: int | None = None) -> tuple[dict, Analysis | None]:
     """Parse, run (or resume) and write a study config; returns ({name: path}, analysis)."""
-    study = load_study(config_path)
-    out = Path(out_dir) if out_dir else Path("out/montecarlo") / Path(config_path).stem
+    study = load_study(config_path, max_rollouts)
+    out = Path(out_dir) if out_dir else study.output_dir
     return run(study, out, resume=resume, progress=progress, resume_hint=f"quadjax montecarlo {config_path} --out {out} --resume")

@@ -29,20 +29,23 @@ import numpy as np
 
 from quadjax import __version__
 from quadjax.config import (
-    COLUMNS, CONTROLLERS, ConfigError, check_keys, gains_to_table, load_preset, load_scenario, load_toml,
-    n_steps_for, parse_controller_options, parse_metrics, read_choice, read_int, read_number, scenario_names, write_gains_file,
+    MAX_SEED, ConfigError, apply_limits, check_keys, check_number, check_scenario_holds, check_size, check_top, gains_to_table,
+    is_finite, load_preset, load_scenario, load_toml, parse_controller, parse_integration, parse_limits, parse_memory,
+    parse_metrics, parse_options, parse_output, parse_scenarios, parse_seeds, read_bool, read_choice, read_int, read_names,
+    show, write_gains_file,
 )
 from quadjax.control import GAIN_NAMES, Gains
 from quadjax.disturbances import AXES
-from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB, Job, atomic_write_text, run_job
+from quadjax.engine import Job, atomic_write_text, run_job
 from quadjax.metrics import METRIC_NAMES
 from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import SimulationOptions, make_timing
 
 METHODS = ("grid", "random", "lhs", "sobol")
 STATISTICS = ("mean", "median", "p95", "worst")
-SWEEP_KEYS = ("controllers", "column", "scenarios", "seeds", "keep", "vary", "sampling", "integration",
-              "options", "metrics", "memory", "objective", "plots", "output")
+SWEEP_KEYS = ("controller", "scenario", "seeds", "keep", "vary", "sampling", "integration",
+              "options", "limits", "metrics", "memory", "objective", "plots", "output")
+DEFAULT_KEEP = ("mse_x", "mse_y", "mse_z", "max_error_x", "overshoot", "peak_tilt", "peak_rotor_speed")
 VARY_KEYS = ("gain", "axes", "values", "linspace", "logspace", "range", "log")
 GAIN_COLUMNS = tuple(f"{g}_{a}" for g in GAIN_NAMES if g != "delta" for a in AXES) + ("delta",)
 
@@ -81,13 +84,14 @@ class Sweep:
     objective: tuple  # (metric, statistic)
     heatmap: tuple  # two labels of varied gains, or ()
     identity: dict
+    output_dir: Path = Path("out/sweeps")  # output.dir; the command's --out overrides it
 
     @property
     def n_rollouts(self) -> int:
         return len(self.controllers) * len(self.scenarios) * len(self.points) * len(self.seeds)
 
 
-def _grid_values(entry: dict, where: str) -> tuple:
+def _grid_values(entry: dict, where: str, max_points: int) -> tuple:
     given = [k for k in ("values", "linspace", "logspace") if k in entry]
     if len(given) != 1:
         raise ConfigError(f"{where} needs exactly one of values, linspace = [min, max, n], logspace = [min, max, n] (or range with sampling)")
@@ -95,15 +99,18 @@ def _grid_values(entry: dict, where: str) -> tuple:
     spec = entry[key]
     if key == "values":
         if not isinstance(spec, list) or not spec:
-            raise ConfigError(f"{where}.values must be a non-empty list of numbers; got {spec!r}")
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in spec):
-            raise ConfigError(f"{where}.values must hold finite numbers only; got {spec!r}")
-        return tuple(float(v) for v in spec)
-    if not (isinstance(spec, list) and len(spec) == 3 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in spec)):
-        raise ConfigError(f"{where}.{key} must be [min, max, n]; got {spec!r}")
-    low, high, n = spec
-    if not float(n).is_integer() or n < 1:
-        raise ConfigError(f"{where}.{key}: n must be an integer >= 1 (an empty grid is not allowed); got {n!r}")
+            raise ConfigError(f"{where}.values must be a non-empty list of numbers; got {show(spec)}")
+        values = tuple(check_number(v, f"{where}.values[{n}]") for n, v in enumerate(spec))
+        if len(set(values)) != len(values):
+            raise ConfigError(f"{where}.values holds a value twice; got {show(spec)}")
+        return values
+    if not (isinstance(spec, list) and len(spec) == 3):
+        raise ConfigError(f"{where}.{key} must be [min, max, n]; got {show(spec)}")
+    low = check_number(spec[0], f"{where}.{key}[0] (min)")
+    high = check_number(spec[1], f"{where}.{key}[1] (max)")
+    n = spec[2]
+    if not is_finite(n) or not float(n).is_integer() or not 1 <= n <= max_points:
+        raise ConfigError(f"{where}.{key}: n must be an integer in [1, {max_points}] (memory.max_rollouts; an empty grid is not allowed); got {show(n)}")
     if low > high:
         raise ConfigError(f"{where}.{key}: min ({low}) must be <= max ({high})")
     if key == "logspace":
@@ -113,7 +120,7 @@ def _grid_values(entry: dict, where: str) -> tuple:
     return tuple(float(v) for v in np.linspace(low, high, int(n)))
 
 
-def _parse_varied(entry, where: str, method: str) -> Varied:
+def _parse_varied(entry, where: str, method: str, max_points: int) -> Varied:
     if not isinstance(entry, dict):
         raise ConfigError(f"{where} must be a table ([[vary]])")
     check_keys(entry, VARY_KEYS, where, required=("gain",))
@@ -123,28 +130,27 @@ def _parse_varied(entry, where: str, method: str) -> Varied:
             raise ConfigError(f"{where}.axes: delta is one scalar for all axes; remove axes")
         axes = ()
     else:
-        names = entry.get("axes", list(AXES))
-        if not isinstance(names, list) or not names or any(a not in AXES for a in names) or len(set(names)) != len(names):
-            raise ConfigError(f"{where}.axes must be a non-empty list of distinct axes from {', '.join(AXES)}; got {names!r}")
-        axes = tuple(AXES.index(a) for a in names)
+        axes = tuple(AXES.index(a) for a in read_names(entry, "axes", where, AXES, AXES, what="axes"))
     if method == "grid":
-        if "range" in entry or "log" in entry:
-            raise ConfigError(f"{where}: range/log are for sampling.method = random, lhs or sobol; with grid use values, linspace or logspace")
-        values = _grid_values(entry, where)
+        for key in ("range", "log"):
+            if key in entry:
+                raise ConfigError(f"{where}.{key} is for sampling.method = random, lhs or sobol; with grid use values, linspace or logspace")
+        values = _grid_values(entry, where, max_points)
         if any(v < 0 for v in values) or (gain in ("c_i", "delta") and any(v <= 0 for v in values)):
             raise ConfigError(f"{where}: gain values must be >= 0 ({gain} > 0); got {list(values)}")
         return Varied(gain, axes, values)
+    for key in ("values", "linspace", "logspace"):
+        if key in entry:
+            raise ConfigError(f"{where}.{key} is for sampling.method = grid; with {method} use range = [min, max] (and log)")
     if "range" not in entry:
         raise ConfigError(f"{where}.range = [min, max] is required with sampling.method = {method!r}")
     spec = entry["range"]
-    if not (isinstance(spec, list) and len(spec) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in spec)):
-        raise ConfigError(f"{where}.range must be [min, max]; got {spec!r}")
-    low, high = float(spec[0]), float(spec[1])
+    if not (isinstance(spec, list) and len(spec) == 2):
+        raise ConfigError(f"{where}.range must be [min, max]; got {show(spec)}")
+    low, high = check_number(spec[0], f"{where}.range[0] (min)"), check_number(spec[1], f"{where}.range[1] (max)")
     if low > high:
         raise ConfigError(f"{where}.range: min ({low}) must be <= max ({high})")
-    log = entry.get("log", False)
-    if not isinstance(log, bool):
-        raise ConfigError(f"{where}.log must be true or false; got {log!r}")
+    log = read_bool(entry, "log", where, False)
     if low < 0 or (gain in ("c_i", "delta") and low <= 0) or (log and low <= 0):
         raise ConfigError(f"{where}.range: min must be >= 0 (> 0 for {gain if gain in ('c_i', 'delta') else 'log sampling'}); got {low}")
     return Varied(gain, axes, None, low, high, log)
@@ -177,84 +183,72 @@ def sample_points(varied: tuple, method: str, budget: int, seed: int) -> np.ndar
     return np.where(logs, logged, linear)
 
 
-def parse_sweep(table: dict) -> Sweep:
-    check_keys(table, SWEEP_KEYS, "", required=("controllers", "scenarios", "vary"))
-    controllers = table["controllers"]
-    if not isinstance(controllers, list) or not controllers or any(c not in CONTROLLERS for c in controllers):
-        raise ConfigError(f"controllers must be a non-empty list from {', '.join(CONTROLLERS)}; got {controllers!r}")
-    column = read_choice(table, "column", "", COLUMNS, "hover")
-    scenarios = table["scenarios"]
-    if not isinstance(scenarios, list) or not scenarios or not all(isinstance(s, str) for s in scenarios):
-        raise ConfigError(f"scenarios must be a non-empty list of scenario names; got {scenarios!r}")
-    unknown = [s for s in scenarios if s not in scenario_names()]
-    if unknown:  # load_scenario's own message names 'scenario.name', a simulate-config key
-        raise ConfigError(f"scenarios: unknown scenario {unknown[0]!r}; allowed: {', '.join(scenario_names())}")
-    specs = [load_scenario(s) for s in scenarios]
-    seeds_spec = table.get("seeds", 1)
-    if isinstance(seeds_spec, list):
-        # Seeds become uint32 keys (simulate._keys): a larger one would silently wrap onto another.
-        if not seeds_spec or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < 2**32 for s in seeds_spec):
-            raise ConfigError(f"seeds must be a count in [1, 2^32] or a non-empty list of integers in [0, 2^32 - 1]; got {seeds_spec!r}")
-        seeds = tuple(seeds_spec)
-    else:
-        seeds = tuple(range(read_int(table, "seeds", "", 1, minimum=1, maximum=2**32)))
-    keep = table.get("keep", ["mse_x", "mse_y", "mse_z", "max_error_x", "overshoot", "peak_tilt", "peak_rotor_speed"])
+def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep") -> Sweep:
+    """Validate a sweep config and size it (refused beyond memory.max_rollouts) before any point is built."""
+    check_top(table, SWEEP_KEYS, "sweep", required=("controller", "scenario", "vary"))
+    memory = parse_memory(table, "sweep", max_rollouts)
+    controllers = parse_controller(table, "sweep")
+    specs = parse_scenarios(table, "sweep")
+    scenarios = tuple(spec.name for spec in specs)
+    seeds = parse_seeds(table, "sweep", memory.max_rollouts)
     metric_names = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
-    if not isinstance(keep, list) or not keep or any(m not in metric_names for m in keep):
-        raise ConfigError(f"keep must be a non-empty list of metrics from {', '.join(metric_names)}; got {keep!r}")
-    sampling = check_keys(table.get("sampling", {}), ("method", "budget", "seed"), "sampling")
+    keep = read_names(table, "keep", "", metric_names, DEFAULT_KEEP, what="metrics")
+    sampling = check_keys(table.get("sampling", {}), ("method", "budget", "seed"), "sampling",
+                          moved={"trials": "sampling.trials applies to studies; a sweep samples sampling.budget points"})
     method = read_choice(sampling, "method", "sampling", METHODS, "grid")
     budget = 0
     if method != "grid":
-        budget = read_int(sampling, "budget", "sampling", 0, minimum=1) if "budget" in sampling else None
-        if budget is None:
+        if "budget" not in sampling:
             raise ConfigError(f"sampling.budget (an integer >= 1) is required with sampling.method = {method!r}")
+        budget = read_int(sampling, "budget", "sampling", 0, minimum=1, maximum=memory.max_rollouts, what="(memory.max_rollouts)")
     elif "budget" in sampling:
         raise ConfigError("sampling.budget is for method = random, lhs or sobol; a grid's size comes from its values")
-    sample_seed = read_int(sampling, "seed", "sampling", 0)
+    sample_seed = read_int(sampling, "seed", "sampling", 0, maximum=MAX_SEED, what="(seeds are uint32)")
     vary = table["vary"]
     if not isinstance(vary, list) or not vary:
         raise ConfigError("vary must be a non-empty array of tables ([[vary]] with gain = ...)")
-    varied = tuple(_parse_varied(v, f"vary[{n}]", method) for n, v in enumerate(vary))
+    if len(vary) > 64:
+        raise ConfigError(f"vary: at most 64 varied gains; got {len(vary)}")
+    varied = tuple(_parse_varied(v, f"vary[{n}]", method, memory.max_rollouts) for n, v in enumerate(vary))
     labels = [v.label for v in varied]
     for v, other in itertools.combinations(varied, 2):
         if v.gain == other.gain and set(v.axes) & set(other.axes) or (v.gain == other.gain == "delta"):
             raise ConfigError(f"vary: {v.label} and {other.label} set the same gain on the same axis")
+    n_points = math.prod(len(v.values) for v in varied) if method == "grid" else budget
+    n_rollouts = len(controllers.labels) * len(scenarios) * n_points * len(seeds)
+    check_size(n_rollouts, memory, f"controllers x scenarios x points x seeds = {len(controllers.labels)} x {len(scenarios)} x {n_points:,} x {len(seeds)}")
     points = sample_points(varied, method, budget, sample_seed)
 
-    horizon_default = max(s.horizon for s in specs)
-    integ = check_keys(table.get("integration", {}), ("dt", "horizon"), "integration")
-    dt = read_number(integ, "dt", "integration", 1e-3, positive=True)
-    horizon = read_number(integ, "horizon", "integration", horizon_default, positive=True)
-    n_steps = n_steps_for(horizon, dt)
-    windows, step_axis = parse_metrics(table.get("metrics", {}), specs[0].metrics, horizon)
-    memory = check_keys(table.get("memory", {}), ("budget_mb",), "memory")
-    budget_mb = read_number(memory, "budget_mb", "memory", float(DEFAULT_MEMORY_BUDGET_MB), positive=True)
+    integ = parse_integration(table, "sweep", max(s.horizon for s in specs))
+    check_scenario_holds(specs, integ.dt)
+    windows, step_axis = parse_metrics(table, specs[0].metrics, integ.horizon)
+    controller_options, _ = apply_limits(parse_options(table), parse_limits(table))
     objective = check_keys(table.get("objective", {}), ("metric", "statistic"), "objective")
     objective_metric = read_choice(objective, "metric", "objective", tuple(keep), keep[0])
     objective_stat = read_choice(objective, "statistic", "objective", STATISTICS, "mean")
     plots = check_keys(table.get("plots", {}), ("heatmap",), "plots")
     heatmap = plots.get("heatmap", labels[:2] if len(labels) >= 2 else [])
-    if not isinstance(heatmap, list) or (heatmap and (len(heatmap) != 2 or any(h not in labels for h in heatmap))):
-        raise ConfigError(f"plots.heatmap must be two of the varied gains ({', '.join(labels)}); got {heatmap!r}")
-    output = check_keys(table.get("output", {}), ("format",), "output")
-    read_choice(output, "format", "output", ("csv",), "csv")
+    if not isinstance(heatmap, list) or (heatmap and (len(heatmap) != 2 or any(h not in labels for h in heatmap) or heatmap[0] == heatmap[1])):
+        raise ConfigError(f"plots.heatmap must be two of the varied gains ({', '.join(labels)}); got {show(heatmap)}")
+    output_dir = parse_output(table, f"out/sweeps/{name}")
+    column = controllers.column
     return Sweep(
-        controllers=tuple(controllers), column=column, scenarios=tuple(scenarios), seeds=seeds, keep=tuple(keep),
+        controllers=controllers.labels, column=column, scenarios=scenarios, seeds=seeds, keep=keep,
         varied=varied, points=points, method=method,
-        timing=make_timing(dt, **windows, horizon=horizon),
-        options=SimulationOptions(n_steps=n_steps, step_axis=step_axis, controller=parse_controller_options(table.get("options", {}))),
-        memory_budget_mb=budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
-        identity={"config": {k: v for k, v in table.items() if k != "memory"}, "quadjax": __version__,
+        timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
+        options=SimulationOptions(n_steps=integ.n_steps, step_axis=step_axis, controller=controller_options),
+        memory_budget_mb=memory.budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
+        identity={"config": {k: v for k, v in table.items() if k not in ("memory", "output")}, "quadjax": __version__,
                   # what the names stand for, so that an edited preset or scenario file makes a different job
-                  "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers},
+                  "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers.labels},
                   "scenarios": {spec.name: [spec.horizon, spec.metrics, jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), spec.scenario)]
                                 for spec in specs}},
+        output_dir=output_dir,
     )
 
 
-def load_sweep(path) -> Sweep:
-    return parse_sweep(load_toml(path))
+def load_sweep(path, max_rollouts: int | None = None) -> Sweep:
+    return parse_sweep(load_toml(path), max_rollouts, Path(path).stem)
 
 
 # --- building the job --------------------------------------------------------------------------
@@ -418,10 +412,10 @@ def _safe(label: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label).strip("_")
 
 
-def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = True) -> dict:
+def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = True, max_rollouts: int | None = None) -> dict:
     """Parse, run (or resume) and write a sweep; returns {name: path} of what was written."""
-    sweep = load_sweep(config_path)
-    out = Path(out_dir) if out_dir else Path("out/sweeps") / Path(config_path).stem
+    sweep = load_sweep(config_path, max_rollouts)
+    out = Path(out_dir) if out_dir else sweep.output_dir
     job = build_job(sweep)
     hint = f"quadjax sweep {config_path} --out {out} --resume"
     results = run_job(job, out, memory_budget_mb=sweep.memory_budget_mb, resume=resume, progress=progress, resume_hint=hint)

@@ -29,29 +29,37 @@ import math
 from pathlib import Path
 
 from quadjax.config import (
-    ConfigError, check_keys, load_toml, n_steps_for, parse_controller, parse_controller_options, read_bool, read_choice,
-    read_int, read_number, read_window, scenario_names, load_scenario,
+    MAX_SEED, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top, is_finite, load_toml,
+    parse_controller, parse_integration, parse_limits, parse_memory, parse_metrics, parse_options, parse_output,
+    parse_scenarios, read_bool, read_choice, read_int, read_names, read_number, read_seed_set, scenario_names, show,
 )
 from quadjax.control import Gains
 
 from tuning.loss import GRADIENT_MODES, LossTerms
 from tuning.params import AXES, TRANSFORMS, TUNABLE, Entry, ParamSpec
 
-TOP_KEYS = ("description", "controller", "options", "integration", "parameters", "loss", "seeds", "optimizer",
-            "gradient", "checkpoint", "output", "report")
+TOP_KEYS = ("description", "controller", "scenario", "options", "limits", "integration", "metrics", "parameters", "loss",
+            "seeds", "optimizer", "gradient", "checkpoint", "output", "report", "memory")
 PARAMETER_KEYS = ("axes", "bounds", "transform", "init")
-LOSS_KEYS = ("scenarios", "axis_weights", "mse_window", "max_error_weight", "max_error_power", "max_error_window",
+LOSS_KEYS = ("scenario_weights", "axis_weights", "max_error_weight", "max_error_power",
              "effort_weight", "tilt_weight", "tilt_penalty_deg", "actuator_weight", "divergence_weight", "cvar",
              "train_saturation")
+MOVED_LOSS_KEYS = {
+    "scenarios": "the scenarios are scenario = [\"hover_d6\", ...] and their weights loss.scenario_weights = {hover_d6 = 1.0}",
+    "mse_window": "use metrics.mse_window",
+    "max_error_window": "use metrics.max_error_window",
+}
+MAX_STEPS_OPTIMIZER = 1_000_000  # optimiser steps of one job
+MAX_SEEDS = 1_000_000  # seeds in one seed set
 SEED_KEYS = ("train", "validation", "test", "batch", "shuffle_seed")
 OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 OPTIMIZER_KEYS = ("name", "learning_rate", "schedule", "final_fraction", "decay_rate", "warmup_steps", "momentum",
                   "weight_decay", "clip_norm", "steps", "validate_every", "patience", "min_improvement")
 REPORT_KEYS = ("enabled", "scenarios", "seeds", "save_every", "horizon")
+DEFAULT_SCENARIO = "hover_d6"  # the loss's scenario when a job names none
 DEFAULT_REPORT_SCENARIOS = ("hover_d1", "hover_d2", "hover_d3", "hover_d4", "hover_d5", "hover_d6",
                             "ellipse", "spiral", "ellipse_d6", "spiral_d6")
-MAX_SEED = 2**32 - 1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -190,25 +198,8 @@ def parse_parameters(table, base: Gains, label: str, where: str = "parameters") 
 
 
 def parse_seed_set(value, where: str) -> tuple:
-    """{first = F, count = N} (seeds F..F+N-1) or a list of distinct non-negative integers."""
-    if isinstance(value, dict):
-        check_keys(value, ("first", "count"), where, required=("count",))
-        first = read_int(value, "first", where, 0, maximum=MAX_SEED)
-        count = read_int(value, "count", where, 0)
-        if first + count - 1 > MAX_SEED:
-            raise ConfigError(f"{where}: seeds must be at most {MAX_SEED}")
-        seeds = tuple(range(first, first + count))
-    elif isinstance(value, list):
-        if not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_SEED for s in value):
-            raise ConfigError(f"{where} must be a list of integers in [0, {MAX_SEED}], got {value!r}")
-        if len(set(value)) != len(value):
-            raise ConfigError(f"{where} lists a seed twice")
-        seeds = tuple(value)
-    else:
-        raise ConfigError(f"{where} must be {{first = F, count = N}} or a list of seeds, got {value!r}")
-    if not seeds:
-        raise ConfigError(f"{where} must hold at least one seed (got none)")
-    return seeds
+    """A seed set (``quadjax.config.read_seed_set``): a count, {first = F, count = N} or a list of distinct seeds."""
+    return read_seed_set(value, where, MAX_SEEDS, "(seeds in one set)")
 
 
 def _overlap(a, b) -> list:
@@ -234,7 +225,7 @@ def parse_seeds(table: dict, where: str = "seeds"):
 def parse_optimizer(table: dict, where: str = "optimizer") -> OptimizerConfig:
     check_keys(table, OPTIMIZER_KEYS, where)
     d = OptimizerConfig()
-    steps = read_int(table, "steps", where, d.steps, minimum=1)
+    steps = read_int(table, "steps", where, d.steps, minimum=1, maximum=MAX_STEPS_OPTIMIZER, what="(optimiser steps)")
     cfg = OptimizerConfig(
         name=read_choice(table, "name", where, OPTIMIZERS, d.name),
         learning_rate=read_number(table, "learning_rate", where, d.learning_rate, positive=True),
@@ -246,8 +237,8 @@ def parse_optimizer(table: dict, where: str = "optimizer") -> OptimizerConfig:
         weight_decay=read_number(table, "weight_decay", where, d.weight_decay, nonnegative=True),
         clip_norm=read_number(table, "clip_norm", where, d.clip_norm, nonnegative=True),
         steps=steps,
-        validate_every=read_int(table, "validate_every", where, d.validate_every, minimum=1),
-        patience=read_int(table, "patience", where, d.patience, minimum=0),
+        validate_every=read_int(table, "validate_every", where, d.validate_every, minimum=1, maximum=max(steps, d.validate_every), what="(optimizer.steps)"),
+        patience=read_int(table, "patience", where, d.patience, minimum=0, maximum=steps, what="(optimizer.steps)"),
         min_improvement=read_number(table, "min_improvement", where, d.min_improvement, nonnegative=True),
     )
     if cfg.final_fraction > 1:
@@ -259,64 +250,63 @@ def parse_optimizer(table: dict, where: str = "optimizer") -> OptimizerConfig:
     return cfg
 
 
-def _scenario_weights(value, where: str) -> tuple:
-    if isinstance(value, str):
-        value = {value: 1.0}
-    if not isinstance(value, dict) or not value:
-        raise ConfigError(f"{where} must be a table of scenario names and weights, e.g. {{ hover_d6 = 1.0 }}")
-    names = scenario_names()
-    out = []
-    for name, weight in value.items():
+def _scenario_weights(value, names: tuple, where: str) -> tuple:
+    """{name = weight} over the job's scenarios (default 1.0 each); at least one weight > 0."""
+    value = {} if value is None else value
+    if not isinstance(value, dict):
+        raise ConfigError(f"{where} must be a table of scenario names and weights, e.g. {{ hover_d6 = 1.0 }}; got {show(value)}")
+    for name in value:
         if name not in names:
-            raise ConfigError(f"{where}.{name}: unknown scenario; scenarios: {', '.join(names)}")
-        w = read_number(value, name, where, nonnegative=True)
-        out.append((name, w))
+            raise ConfigError(f"{where}.{name}: not a scenario of this job; scenario = {show(list(names))}")
+    out = tuple((name, read_number(value, name, where, 1.0, nonnegative=True)) for name in names)
     if not any(w > 0 for _, w in out):
         raise ConfigError(f"{where}: at least one scenario weight must be > 0")
-    return tuple(out)
+    return out
 
 
 # --- the whole job -------------------------------------------------------------------------------
 
 
-def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> TuningConfig:
-    check_keys(table, TOP_KEYS, "", required=("controller", "parameters", "seeds"))
+def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max_rollouts: int | None = None) -> TuningConfig:
+    check_top(table, TOP_KEYS, "tune", required=("controller", "parameters", "seeds"))
     description = table.get("description", name)
     if not isinstance(description, str):
-        raise ConfigError("description must be a string")
-    label, base = parse_controller(table["controller"], base_dir)
-    controller = table["controller"]
-    if "preset" in controller:
-        label = f"{label} ({controller.get('column', 'hover')})"
-    options = parse_controller_options(table.get("options", {}))
+        raise ConfigError(f"description must be a string, got {show(description)}")
+    controllers = parse_controller(table, "tune", base_dir)
+    label, base = controllers.labels[0], controllers.gains[0]
+    if controllers.column:
+        label = f"{label} ({controllers.column})"
+    options, _ = apply_limits(parse_options(table), parse_limits(table))
     spec = parse_parameters(table["parameters"], base, label)
 
-    loss = check_keys(table.get("loss", {}), LOSS_KEYS, "loss")
-    weights = _scenario_weights(loss.get("scenarios", {"hover_d6": 1.0}), "loss.scenarios")
-    specs = [load_scenario(n) for n, _ in weights]
+    loss = check_keys(table.get("loss", {}), LOSS_KEYS, "loss", moved=MOVED_LOSS_KEYS)
+    specs = parse_scenarios(table if "scenario" in table else {**table, "scenario": DEFAULT_SCENARIO}, "tune")
+    weights = _scenario_weights(loss.get("scenario_weights"), tuple(s.name for s in specs), "loss.scenario_weights")
     axis_weights = loss.get("axis_weights", [1.0, 0.0, 0.0])
     if (not isinstance(axis_weights, list) or len(axis_weights) != 3
-            or not all(isinstance(w, (int, float)) and not isinstance(w, bool) and math.isfinite(w) and w >= 0 for w in axis_weights)):
-        raise ConfigError(f"loss.axis_weights must be three numbers >= 0 (x, y, z), got {axis_weights!r}")
+            or not all(is_finite(w) and w >= 0 for w in axis_weights)):
+        raise ConfigError(f"loss.axis_weights must be three finite numbers >= 0 (x, y, z), got {show(axis_weights)}")
 
-    integ = check_keys(table.get("integration", {}), ("dt", "horizon"), "integration")
-    dt = read_number(integ, "dt", "integration", 1e-3, positive=True)
     # Windows first against the longest scenario, then the horizon defaults to the latest window end.
     longest = max(s.horizon for s in specs)
-    mse_windows, max_windows = [], []
-    for s in specs:
-        where = "loss" if "mse_window" in loss else f"scenarios/{s.name}.metrics"
-        source = loss if "mse_window" in loss else s.metrics
-        mse_windows.append(read_window(source, "mse_window", where, (20.0, 30.0), longest, dt))
-        max_source = loss if "max_error_window" in loss else {"max_error_window": list(mse_windows[-1])}
-        max_windows.append(read_window(max_source, "max_error_window", "loss", None, longest, dt))
-    latest = max(max(w[1] for w in mse_windows), max(w[1] for w in max_windows))
-    horizon = read_number(integ, "horizon", "integration", latest, positive=True)
+    per_scenario = {}
+
+    def latest_window_end(dt: float) -> float:
+        for s in specs:
+            per_scenario[s.name] = parse_metrics(table, s.metrics, longest, dt=dt, kind="tune")[0]
+        return max(max(w["mse"][1], w["max_error"][1]) for w in per_scenario.values())
+
+    integ = parse_integration(table, "tune", latest_window_end)
+    if not per_scenario:
+        latest_window_end(integ.dt)
+    dt, horizon, n_steps = integ.dt, integ.horizon, integ.n_steps
+    check_scenario_holds(specs, dt)
+    mse_windows = [per_scenario[s.name]["mse"] for s in specs]
+    max_windows = [per_scenario[s.name]["max_error"] for s in specs]
     for w_list, key in ((mse_windows, "mse_window"), (max_windows, "max_error_window")):
         for s, w in zip(specs, w_list):
             if w[1] > horizon + 1e-9:
-                raise ConfigError(f"loss.{key} {list(w)} of {s.name} ends after integration.horizon ({horizon} s)")
-    n_steps = n_steps_for(horizon, dt)
+                raise ConfigError(f"metrics.{key} {list(w)} of {s.name} ends after integration.horizon ({horizon} s)")
 
     tilt_limit_deg = math.degrees(options.tilt_limit)
     actuator_weight = read_number(loss, "actuator_weight", "loss", 0.0, nonnegative=True)
@@ -346,33 +336,32 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
     train_saturation = read_bool(loss, "train_saturation", "loss", True)
     train, validation, test, batch, shuffle = parse_seeds(check_keys(table["seeds"], SEED_KEYS, "seeds"))
     optimizer = parse_optimizer(table.get("optimizer", {}))
+    memory = parse_memory(table, "tune", max_rollouts)
+    per_step = batch * len(specs)
+    n_rollouts = optimizer.steps * per_step + (optimizer.steps // optimizer.validate_every + 1) * len(validation) * len(specs)
+    check_size(n_rollouts, memory, f"optimizer.steps x seeds.batch x scenarios + validations = {optimizer.steps:,} x {batch} x "
+                                   f"{len(specs)} + {optimizer.steps // optimizer.validate_every + 1} x {len(validation)} x {len(specs)}")
     grad = check_keys(table.get("gradient", {}), ("mode", "segment"), "gradient")
     mode = read_choice(grad, "mode", "gradient", GRADIENT_MODES, "forward")
-    segment = read_int(grad, "segment", "gradient", 0, minimum=0)
+    segment = read_int(grad, "segment", "gradient", 0, minimum=0, maximum=n_steps, what="(the number of steps)")
     if segment and n_steps % segment:
         raise ConfigError(f"gradient.segment ({segment}) must divide the number of steps ({n_steps})")
     if segment and mode != "reverse":
         raise ConfigError("gradient.segment (checkpointed scan) applies to mode = \"reverse\" only")
     checkpoint = check_keys(table.get("checkpoint", {}), ("every",), "checkpoint")
-    every = read_int(checkpoint, "every", "checkpoint", 10, minimum=1)
-    out = check_keys(table.get("output", {}), ("dir",), "output")
-    out_dir = out.get("dir", f"out/tune/{name}")
-    if not isinstance(out_dir, str):
-        raise ConfigError("output.dir must be a path string")
+    every = read_int(checkpoint, "every", "checkpoint", 10, minimum=1, maximum=max(optimizer.steps, 10), what="(optimizer.steps)")
+    out_dir = parse_output(table, f"out/tune/{name}")
     report = check_keys(table.get("report", {}), REPORT_KEYS, "report")
-    rep_scenarios = report.get("scenarios", list(DEFAULT_REPORT_SCENARIOS))
-    known = scenario_names()
-    if not isinstance(rep_scenarios, list) or not all(isinstance(s, str) and s in known for s in rep_scenarios):
-        raise ConfigError(f"report.scenarios must be a list of scenario names ({', '.join(known)}), got {rep_scenarios!r}")
+    rep_scenarios = read_names(report, "scenarios", "report", scenario_names(), DEFAULT_REPORT_SCENARIOS, what="scenarios")
     rep = ReportConfig(
         enabled=read_bool(report, "enabled", "report", True),
         scenarios=tuple(rep_scenarios),
         seeds=read_int(report, "seeds", "report", min(32, len(test)), minimum=1, maximum=len(test)),
-        save_every=read_int(report, "save_every", "report", 20, minimum=1),
+        save_every=read_int(report, "save_every", "report", 20, minimum=1, maximum=n_steps, what="(the number of steps)"),
         horizon=read_number(report, "horizon", "report", 0.0, positive=True) if "horizon" in report else None,
     )
-    determining = {k: table.get(k) for k in ("controller", "options", "integration", "parameters", "loss", "seeds",
-                                             "optimizer", "gradient")}
+    determining = {k: table.get(k) for k in ("controller", "scenario", "options", "limits", "integration", "metrics", "parameters",
+                                             "loss", "seeds", "optimizer", "gradient")}
     fingerprint = hashlib.sha256(json.dumps(determining, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return TuningConfig(
         name=name, description=description, label=label, base_gains=base, spec=spec, controller_options=options,
@@ -385,7 +374,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path(".")) -> 
     )
 
 
-def load_tuning(path) -> TuningConfig:
+def load_tuning(path, max_rollouts: int | None = None) -> TuningConfig:
     """Parse and validate ``configs/tuning/NAME.toml`` (relative gains files resolve beside it)."""
     path = Path(path)
-    return parse_tuning(load_toml(path), path.stem, path.parent)
+    return parse_tuning(load_toml(path), path.stem, path.parent, max_rollouts)

@@ -60,7 +60,9 @@ def reference_gains(cfg: TuningConfig, scenario: str) -> Gains:
     """The paper's Table II gains for a scenario (hover or tracking column), or the job's initial gains."""
     controller = cfg.source.get("controller", {}) if cfg.source else {}
     if "preset" in controller:
-        return load_preset(controller["preset"], "hover" if scenario.startswith("hover") else "tracking")
+        preset = controller["preset"]
+        preset = preset[0] if isinstance(preset, list) else preset  # preset = ["IAIBSMC"] is allowed too
+        return load_preset(preset, "hover" if scenario.startswith("hover") else "tracking")
     return cfg.spec.to_gains(cfg.spec.initial(), cfg.base_gains)
 
 

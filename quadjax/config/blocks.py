@@ -1,0 +1,330 @@
+"""One parser per shared block, with one set of keys and one meaning in every config kind.
+
+The kinds are ``simulate``, ``sweep``, ``study`` (``quadjax montecarlo``) and ``tune``. Shared:
+
+    [controller]   preset (a name; a list of names where several run: sweep, study), column,
+                   gains_file (simulate, tune: one gain set instead of a preset)
+    scenario       a name; a list of names (sweep, tune); an inline scenario table (simulate)
+    seeds          a seed set: a count N (seeds 0..N-1), a list, or {first, count}
+                   (simulate: one seed; tune: [seeds] train / validation / test, each a seed set)
+    [integration]  dt, horizon, save_every (simulate)
+    [options]      k_estimate, attitude_derivatives, filter_frequency, filter_damping
+    [limits]       rotor_speed_min, rotor_speed_max (rad/s; either one turns rotor limits on), tilt_deg
+    [metrics]      mse_window, max_error_window, step_window, steady_state_window, step_axis
+    [output]       dir
+    [memory]       budget_mb (sweep, study), max_rollouts (sweep, study, tune)
+
+A key of the old dialect raises an error that names its replacement (``OLD_TOP_KEYS`` and the
+``moved`` tables below). Defaults come from ``library.DEFAULTS``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Callable
+
+from quadjax.control import ATTITUDE_DERIVATIVES, K_ESTIMATES, ControllerOptions
+from quadjax.errors import ConfigError
+
+from quadjax.config.library import (
+    COLUMNS, CONTROLLERS, DEFAULTS, METRIC_KEYS, ScenarioSpec, default_windows, load_gains_file, load_preset, load_scenario,
+    parse_scenario, scenario_names,
+)
+from quadjax.config.readers import (
+    MAX_SEED, check_int, check_keys, dotted, hold_steps, n_steps_for, read_choice, read_int, read_names, read_number,
+    read_path, read_window, show,
+)
+
+KINDS = ("simulate", "sweep", "study", "tune")
+MULTI = ("sweep", "study")  # the kinds that run several presets
+
+OLD_TOP_KEYS = {  # the old dialect's top-level keys -> their replacement
+    "controllers": "the presets are [controller] preset = [\"AIBC\", ...]",
+    "column": "use controller.column",
+    "scenarios": "use scenario = [\"hover_d6\", ...]",
+    "seed": "use seeds = [N] (simulate) or sampling.seed (a study's draws)",
+    "trials": "use sampling.trials",
+}
+
+
+# --- [controller] ------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Controllers:
+    """The gain sets a config runs: presets (Table II) of one column, or one gains file."""
+
+    labels: tuple  # preset names, or the gains file's stem
+    gains: tuple  # Gains per label
+    column: str  # the presets' column (hover, tracking); "" for a gains file
+    gains_file: Path | None = None
+
+    @property
+    def presets(self) -> tuple:
+        return () if self.gains_file else self.labels
+
+
+def parse_controller(top: dict, kind: str, base_dir: Path = Path(".")) -> Controllers:
+    """``[controller]``: preset (+ column), or gains_file (simulate, tune)."""
+    where = "controller"
+    table = check_keys(top.get(where, {}), ("preset", "column", "gains_file"), where,
+                       moved={"presets": "use controller.preset (a name or a list)"})
+    if ("preset" in table) == ("gains_file" in table):
+        raise ConfigError(f"{where} needs exactly one of 'preset' ({', '.join(CONTROLLERS)}) or 'gains_file' (a path)")
+    if "gains_file" in table:
+        if kind in MULTI:
+            raise ConfigError(f"{where}.gains_file applies to simulate and tune configs; a {kind} runs presets (controller.preset)")
+        if "column" in table:  # it would be silently ignored
+            raise ConfigError(f"{where}.column applies to a preset only; a gains file holds one gain set")
+        path = read_path(table, "gains_file", where, base_dir)
+        return Controllers((path.stem,), (load_gains_file(path, f"{where}.gains_file"),), "", path)
+    presets = read_names(table, "preset", where, CONTROLLERS, single=kind not in MULTI, what="presets")
+    column = read_choice(table, "column", where, COLUMNS, DEFAULTS["controller.column"])
+    return Controllers(presets, tuple(load_preset(p, column) for p in presets), column)
+
+
+# --- scenario ----------------------------------------------------------------------------------
+
+
+def parse_scenarios(top: dict, kind: str) -> tuple:
+    """``scenario``: a name, a list of names (sweep, tune), or an inline table (simulate)."""
+    if "scenario" not in top:
+        raise ConfigError(f"missing key 'scenario' (a scenario name from {', '.join(scenario_names())})")
+    value = top["scenario"]
+    if isinstance(value, dict):
+        if kind != "simulate":
+            raise ConfigError(f"scenario: an inline scenario table applies to simulate configs; a {kind} names scenarios from "
+                              f"{', '.join(scenario_names())}")
+        if "name" in value:
+            raise ConfigError(f"scenario.name is not a key here: give the name as scenario = {show(value['name'])}"
+                              " (or an inline scenario table without name)")
+        return (parse_scenario(value, "inline", "scenario"),)
+    names = read_names(top, "scenario", "", scenario_names(), single=kind in ("simulate", "study"), what="scenarios")
+    return tuple(load_scenario(n) for n in names)
+
+
+def check_scenario_holds(specs, dt: float) -> None:
+    """A scenario's noise hold follows the one rule for holds (``readers.hold_steps``) at this dt."""
+    for spec in specs:
+        where = "scenario.disturbance" if spec.name == "inline" else f"scenarios/{spec.name}.disturbance"
+        hold_steps(float(spec.scenario.disturbance.noise_hold), dt, f"{where}.noise_hold")
+
+
+# --- seeds -------------------------------------------------------------------------------------
+
+
+def read_seed_set(value, where: str, max_count: int, what: str = "") -> tuple:
+    """A count N (seeds 0..N-1), a list of distinct integers, or {first = F, count = N}; at most ``max_count`` seeds."""
+    if isinstance(value, dict):
+        check_keys(value, ("first", "count"), where, required=("count",))
+        first = read_int(value, "first", where, 0, maximum=MAX_SEED, what="(seeds are uint32)")
+        count = read_int(value, "count", where, 0, minimum=1, maximum=max_count, what=what)
+        if first + count - 1 > MAX_SEED:
+            raise ConfigError(f"{where}: seeds must be at most {MAX_SEED} (seeds are uint32), got first + count - 1 = {first + count - 1}")
+        return tuple(range(first, first + count))
+    if isinstance(value, list):
+        if not value:
+            raise ConfigError(f"{where} must hold at least one seed (got none)")
+        if len(value) > max_count:
+            raise ConfigError(f"{where} holds {len(value)} seeds, more than {max_count}{' ' + what if what else ''}")
+        for n, s in enumerate(value):
+            check_int(s, dotted(where, n), maximum=MAX_SEED, what="(seeds are uint32)")
+        twice = sorted({s for s in value if value.count(s) > 1})
+        if twice:
+            raise ConfigError(f"{where} lists seed {twice[0]} twice; got {show(value)}")
+        return tuple(value)
+    if isinstance(value, int) and not isinstance(value, bool):
+        return tuple(range(check_int(value, where, minimum=1, maximum=max_count, what=what)))
+    raise ConfigError(f"{where} must be a count, a list of seeds or {{first = F, count = N}}, got {show(value)}")
+
+
+def parse_seeds(top: dict, kind: str, max_count: int) -> tuple:
+    """Top-level ``seeds`` of a simulate (one seed, default 0) or sweep config (default 1: seed 0)."""
+    seeds = read_seed_set(top.get("seeds", 1), "seeds", max_count, "(memory.max_rollouts)" if kind != "simulate" else "")
+    if kind == "simulate" and len(seeds) != 1:
+        raise ConfigError(f"seeds: a simulate config runs one seed (e.g. seeds = [3]); got {show(top['seeds'])}")
+    return seeds
+
+
+# --- [integration] -----------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Integration:
+    dt: float  # s
+    horizon: float  # s
+    n_steps: int
+    save_every: int = 0  # steps between stored trajectory points (simulate); 0: none
+
+
+def parse_integration(top: dict, kind: str, default_horizon: float | Callable[[float], float]) -> Integration:
+    """``[integration]``: dt, horizon (default: the scenario's; a callable gets dt) and save_every (simulate)."""
+    from quadjax.config.readers import default_save_every
+
+    where = "integration"
+    allowed = ("dt", "horizon", "save_every") if kind == "simulate" else ("dt", "horizon")
+    table = check_keys(top.get(where, {}), allowed, where, moved={
+        "save_every": "integration.save_every applies to simulate configs (a study's trajectories: plots.envelope_points)"})
+    dt = read_number(table, "dt", where, DEFAULTS["integration.dt"], positive=True)
+    default = default_horizon(dt) if callable(default_horizon) else default_horizon
+    horizon = read_number(table, "horizon", where, default, positive=True)
+    n_steps = n_steps_for(horizon, dt)
+    save_every = 0
+    if kind == "simulate":
+        default_every = default_save_every(n_steps) if "save_every" not in table else 0
+        save_every = read_int(table, "save_every", where, default_every, minimum=0, maximum=n_steps, what="(the number of steps)")
+        if save_every and n_steps % save_every:
+            raise ConfigError(f"integration.save_every ({save_every}) must divide the number of steps ({n_steps})")
+    return Integration(dt, horizon, n_steps, save_every)
+
+
+# --- [options] and [limits] --------------------------------------------------------------------
+
+
+OPTION_KEYS = ("k_estimate", "attitude_derivatives", "filter_frequency", "filter_damping")
+_MOVED_OPTIONS = {
+    "tilt_limit_deg": "use limits.tilt_deg",
+    "rotor_limits": "rotor limits are on when [limits] gives rotor_speed_min or rotor_speed_max; delete it",
+    "rotor_speed_min": "use limits.rotor_speed_min",
+    "rotor_speed_max": "use limits.rotor_speed_max",
+}
+
+
+def parse_options(top: dict) -> dict:
+    """``[options]``: the controller's choices the paper leaves open (NOTES.md sections 2-4)."""
+    where = "options"
+    table = check_keys(top.get(where, {}), OPTION_KEYS, where, moved=_MOVED_OPTIONS)
+    return {
+        "k_estimate": read_choice(table, "k_estimate", where, K_ESTIMATES, DEFAULTS["options.k_estimate"]),
+        "attitude_derivatives": read_choice(table, "attitude_derivatives", where, ATTITUDE_DERIVATIVES,
+                                            DEFAULTS["options.attitude_derivatives"]),
+        "filter_frequency": read_number(table, "filter_frequency", where, DEFAULTS["options.filter_frequency"], positive=True),
+        "filter_damping": read_number(table, "filter_damping", where, DEFAULTS["options.filter_damping"], positive=True),
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Physical limits: the rotors' speed range and the bound on the commanded tilt."""
+
+    rotor_speed: tuple | None  # (min, max) rad/s; None: the paper's rotors, without limits
+    tilt: float  # rad, bound on the commanded roll and pitch
+
+
+def parse_limits(top: dict) -> Limits:
+    """``[limits]``: rotor_speed_min, rotor_speed_max (either turns the rotor limits on), tilt_deg."""
+    where = "limits"
+    table = check_keys(top.get(where, {}), ("rotor_speed_min", "rotor_speed_max", "tilt_deg"), where,
+                       moved={"tilt_limit_deg": "use limits.tilt_deg", "rotor_limits": _MOVED_OPTIONS["rotor_limits"]})
+    speeds = None
+    if "rotor_speed_min" in table or "rotor_speed_max" in table:
+        low = read_number(table, "rotor_speed_min", where, DEFAULTS["limits.rotor_speed_min"], nonnegative=True)
+        high = read_number(table, "rotor_speed_max", where, DEFAULTS["limits.rotor_speed_max"], positive=True)
+        if low >= high:
+            raise ConfigError(f"{where}.rotor_speed_min ({low}) must be < {where}.rotor_speed_max ({high})")
+        speeds = (low, high)
+    tilt = read_number(table, "tilt_deg", where, DEFAULTS["limits.tilt_deg"], positive=True, maximum=90.0, what=" deg")
+    return Limits(speeds, math.radians(tilt))
+
+
+def apply_limits(options: dict, limits: Limits, *, plant: bool = False) -> tuple[ControllerOptions, tuple | None]:
+    """The one adapter from ``[options]`` + ``[limits]`` to today's objects.
+
+    Returns the ``ControllerOptions`` and, with ``plant`` (a study, whose rotors are modelled by
+    ``quadjax.effects``), the rotor-speed range for the plant's actuators instead of the
+    controller's saturation. When rotor limits become a property of the simulated vehicle, this
+    is the one function to retarget.
+    """
+    extra = {}
+    if limits.rotor_speed is not None and not plant:
+        extra = {"rotor_limits": True, "rotor_speed_min": limits.rotor_speed[0], "rotor_speed_max": limits.rotor_speed[1]}
+    return ControllerOptions(**options, tilt_limit=limits.tilt, **extra), (limits.rotor_speed if plant else None)
+
+
+# --- [metrics] ---------------------------------------------------------------------------------
+
+
+def parse_metrics(top: dict, defaults: dict, horizon: float, dt: float | None = None, kind: str = "simulate") -> tuple[dict, int]:
+    """``[metrics]``: windows (s) and the step axis; the table overrides the scenario's ``defaults``.
+
+    Returns ({mse, max_error, step, steady_state}: window) and the step axis index. With ``dt``
+    every window must contain at least one integration step. In a tuning job only the loss's
+    windows apply (mse_window, max_error_window), and max_error_window defaults to mse_window.
+    """
+    where = "metrics"
+    keys = ("mse_window", "max_error_window") if kind == "tune" else METRIC_KEYS
+    table = check_keys(top.get(where, {}), keys, where)
+    base = default_windows(horizon, defaults)
+    if kind == "tune":
+        base["max_error_window"] = table.get("mse_window", base["mse_window"])
+    merged = {**base, **table}
+
+    def window(key):
+        if key in table:
+            return read_window(merged, key, where, None, horizon, dt)
+        origin = "scenario.metrics" if key in defaults else "defaults"
+        try:
+            return read_window(merged, key, origin, None, horizon, dt)
+        except ConfigError as exc:
+            raise ConfigError(f"{exc} (the scenario's default; set {where}.{key} to override)") from None
+
+    windows = {name[: -len("_window")]: window(name) for name in METRIC_KEYS if name.endswith("_window")}
+    if kind == "tune":
+        return windows, 0
+    axis = read_choice({**defaults, **table}, "step_axis", where if "step_axis" in table else "scenario.metrics", ("x", "y", "z"),
+                       DEFAULTS["metrics.step_axis"])
+    return windows, ("x", "y", "z").index(axis)
+
+
+# --- [output] and [memory] ---------------------------------------------------------------------
+
+
+def parse_output(top: dict, default_dir: str) -> Path:
+    """``[output]``: dir (the command's --out overrides it)."""
+    where = "output"
+    table = check_keys(top.get(where, {}), ("dir",), where, moved={
+        "format": "CSV is the only format; delete output.format",
+        "envelope_points": "use plots.envelope_points",
+    })
+    if "dir" in table and (not isinstance(table["dir"], str) or not table["dir"]):
+        raise ConfigError(f"output.dir must be a path string, got {show(table['dir'])}")
+    return Path(table.get("dir", default_dir))
+
+
+@dataclasses.dataclass(frozen=True)
+class Memory:
+    budget_mb: float  # MB per chunk of rollouts (quadjax.engine)
+    max_rollouts: int  # a larger job is refused before anything is built
+
+
+def parse_memory(top: dict, kind: str, max_rollouts: int | None = None) -> Memory:
+    """``[memory]``: budget_mb (sweep, study) and max_rollouts; ``max_rollouts`` (--max-rollouts) overrides the key."""
+    from quadjax.engine import DEFAULT_MEMORY_BUDGET_MB
+
+    where = "memory"
+    keys = ("max_rollouts",) if kind == "tune" else ("budget_mb", "max_rollouts")
+    table = check_keys(top.get(where, {}), keys, where, moved={"budget_mb": "memory.budget_mb applies to sweeps and studies"})
+    budget = read_number(table, "budget_mb", where, float(DEFAULT_MEMORY_BUDGET_MB), positive=True, maximum=1e9, what=" MB")
+    limit = read_int(table, "max_rollouts", where, DEFAULTS["memory.max_rollouts"], minimum=1, maximum=10**15)
+    return Memory(budget, max_rollouts if max_rollouts is not None else limit)
+
+
+def check_size(n_rollouts: int, memory: Memory, what: str) -> None:
+    """Refuse a job of more than ``memory.max_rollouts`` rollouts before anything is allocated."""
+    if n_rollouts > memory.max_rollouts:
+        raise ConfigError(f"{what} = {n_rollouts:,} rollouts, more than memory.max_rollouts = {memory.max_rollouts:,}; "
+                          "shrink the job or raise memory.max_rollouts (or --max-rollouts)")
+
+
+def check_top(top: dict, allowed, kind: str, required=()) -> dict:
+    """The top-level keys of a ``kind`` config; old-dialect keys name their replacement."""
+    return check_keys(top, allowed, "", required=required, moved={k: v for k, v in OLD_TOP_KEYS.items() if k not in allowed})
+
+
+__all__ = [
+    "Controllers", "Integration", "Limits", "Memory", "ScenarioSpec", "apply_limits", "check_scenario_holds", "check_size",
+    "check_top", "parse_controller", "parse_integration", "parse_limits", "parse_memory", "parse_metrics", "parse_options",
+    "parse_output", "parse_scenarios", "parse_seeds", "read_seed_set",
+]
