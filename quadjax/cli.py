@@ -87,7 +87,7 @@ def _sweep(args) -> int:
 
     initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     try:
-        written = run_sweep(args.config, args.out, resume=args.resume, progress=not args.quiet)
+        written = run_sweep(args.config, args.out, resume=args.resume, progress=not args.quiet, max_rollouts=args.max_rollouts)
     except Interrupted:
         return 130
     for name, path in written.items():
@@ -105,7 +105,8 @@ def _montecarlo(args) -> int:
 
     initialize_distributed(args.coordinator, args.num_processes, args.process_id)
     try:
-        written, analysis = run_study(args.config, args.out, resume=args.resume, progress=not args.quiet)
+        written, analysis = run_study(args.config, args.out, resume=args.resume, progress=not args.quiet,
+                                      max_rollouts=args.max_rollouts)
     except Interrupted:
         return 130
     if analysis is not None:
@@ -122,8 +123,13 @@ def _montecarlo(args) -> int:
 def _tune(args) -> int:
     from tuning.job import run_config  # the tuning package validates the config before anything compiles
 
-    run_config(args.config, args.out, resume=args.resume, report=False if args.no_report else None)
+    run_config(args.config, args.out, resume=args.resume, report=False if args.no_report else None, max_rollouts=args.max_rollouts)
     return 0
+
+
+def _add_max_rollouts(parser) -> None:
+    parser.add_argument("--max-rollouts", type=int, metavar="N",
+                        help="refuse a job of more than N rollouts (default: the config's memory.max_rollouts, 10,000,000)")
 
 
 def _add_distributed_flags(parser) -> None:
@@ -151,6 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", help="output folder (default: out/sweeps/<config name>)")
     swp.add_argument("--resume", action="store_true", help="continue a killed sweep in --out, skipping finished chunks")
     swp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_max_rollouts(swp)
     _add_distributed_flags(swp)
     swp.set_defaults(run=_sweep)
     mcs = sub.add_parser("montecarlo", help="run a Monte Carlo robustness study from a TOML config (chunked, sharded, resumable)")
@@ -158,6 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     mcs.add_argument("--out", help="output folder (default: out/montecarlo/<config name>)")
     mcs.add_argument("--resume", action="store_true", help="continue a killed study in --out, skipping finished chunks")
     mcs.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_max_rollouts(mcs)
     _add_distributed_flags(mcs)
     mcs.set_defaults(run=_montecarlo)
     tun = sub.add_parser("tune", help="tune gains with optax from a TOML config (checkpointed, resumable)")
@@ -172,6 +180,7 @@ def add_tune_arguments(parser) -> None:
     parser.add_argument("--out", help="output folder (default: the config's output.dir)")
     parser.add_argument("--resume", action="store_true", help="continue a killed job from the checkpoint in --out")
     parser.add_argument("--no-report", action="store_true", help="write the tuned gains and history only")
+    _add_max_rollouts(parser)
 
 
 def main(argv=None) -> int:

@@ -143,7 +143,7 @@ def test_shipped_simulate_configs_parse(path):
     exp = load_simulate(path)
     assert_valid_experiment(exp)
     table = _read(path)
-    assert exp.seed == table.get("seed", 0)
+    assert exp.seed == table.get("seeds", [0])[0]
     assert exp.label == table["controller"]["preset"]
 
 
@@ -213,7 +213,7 @@ def test_gains_file_round_trip(tmp_path, controller, column):
 def test_gains_file_relative_to_the_config(tmp_path):
     write_gains_file(tmp_path / "mine.toml", load_preset("AIBC", "tracking"))
     cfg = tmp_path / "sim.toml"
-    cfg.write_text('[controller]\ngains_file = "mine.toml"\n[scenario]\nname = "hover_d1"\n')
+    cfg.write_text('scenario = "hover_d1"\n[controller]\ngains_file = "mine.toml"\n')
     assert load_simulate(cfg).label == "mine"
 
 
@@ -234,7 +234,7 @@ CASES = {
     "noise key on a pulse": (with_value(CUSTOM, (*PART_PATH, 0, "std"), 1.0), "scenario.disturbance.parts[0].std"),
     "unknown disturbance key": (with_value(CUSTOM, ("scenario", "disturbance", "gust"), 1.0), "scenario.disturbance.gust", "parts"),
     "unknown initial key": (with_value(CUSTOM, ("scenario", "initial"), {"attitude": [0, 0, 0]}), "scenario.initial.attitude", "position"),
-    "name beside an inline scenario": (with_value(HOVER, ("scenario", "horizon"), 10.0), "scenario.name", "horizon"),
+    "name beside an inline scenario": (with_value(HOVER, ("scenario",), {"name": "hover_d6", "horizon": 10.0}), "scenario.name", "horizon"),
     # missing fields
     "no controller": (without(HOVER, ("controller",)), "'controller'"),
     "no scenario": (without(HOVER, ("scenario",)), "'scenario'"),
@@ -250,13 +250,14 @@ CASES = {
     "dt as a boolean": (with_value(HOVER, ("integration", "dt"), True), "integration.dt", "number"),
     "dt as a list": (with_value(HOVER, ("integration", "dt"), [0.001]), "integration.dt"),
     "dt as a date": (with_value(HOVER, ("integration", "dt"), datetime.date(2024, 1, 1)), "integration.dt"),
-    "seed as a float": (with_value(HOVER, ("seed",), 1.5), "seed", "integer"),
-    "seed as a boolean": (with_value(HOVER, ("seed",), True), "seed", "integer"),
+    "seed as a float": (with_value(HOVER, ("seeds",), [1.5]), "seed", "integer"),
+    "seed as a boolean": (with_value(HOVER, ("seeds",), [True]), "seed", "integer"),
     "save_every as a float": (with_value(HOVER, ("integration", "save_every"), 10.0), "integration.save_every", "integer"),
-    "rotor_limits as a number": (with_value(HOVER, ("options", "rotor_limits"), 1), "options.rotor_limits", "true or false"),
-    "rotor_limits as a string": (with_value(HOVER, ("options", "rotor_limits"), "false"), "options.rotor_limits", "true or false"),
+    # rotor_limits (a boolean) is gone: rotor limits are on when [limits] gives a rotor speed
+    "rotor_limits of the old dialect": (with_value(HOVER, ("options", "rotor_limits"), True), "options.rotor_limits", "[limits]"),
+    "rotor_limits in limits": (with_value(HOVER, ("limits", "rotor_limits"), "false"), "limits.rotor_limits", "[limits]"),
     "filter_frequency as a list": (with_value(HOVER, ("options", "filter_frequency"), [200.0]), "options.filter_frequency"),
-    "tilt as a boolean": (with_value(HOVER, ("options", "tilt_limit_deg"), False), "options.tilt_limit_deg", "number"),
+    "tilt as a boolean": (with_value(HOVER, ("limits", "tilt_deg"), False), "limits.tilt_deg", "number"),
     "options not a table": (with_value(HOVER, ("options",), "fast"), "options must be a table"),
     "integration not a table": (with_value(HOVER, ("integration",), [0.001, 40.0]), "integration must be a table"),
     "scenario a number": (with_value(HOVER, ("scenario",), 6), "scenario"),
@@ -318,8 +319,10 @@ CASES = {
     "unknown preset": (with_value(HOVER, ("controller", "preset"), "PID"), "controller.preset", "AIBC, IAIBC, IAIIBC, IAIBSMC"),
     "preset in lower case": (with_value(HOVER, ("controller", "preset"), "iaibsmc"), "controller.preset", "IAIBSMC"),
     "unknown column": (with_value(HOVER, ("controller", "column"), "landing"), "controller.column", "hover, tracking"),
-    "unknown scenario name": (with_value(HOVER, ("scenario", "name"), "hover_d9"), "scenario.name", "hover_d1", "spiral_d6"),
-    "unknown scenario string": (with_value(HOVER, ("scenario",), "hover_d9"), "scenario.name", "hover_d1"),
+    "unknown scenario name": (with_value(HOVER, ("scenario",), ["hover_d9"]), "scenario", "hover_d1", "spiral_d6"),
+    "unknown scenario string": (with_value(HOVER, ("scenario",), "hover_d9"), "scenario", "hover_d1"),
+    "scenario.name of the old dialect": (with_value(HOVER, ("scenario",), {"name": "hover_d6"}), "scenario.name", 'scenario = "hover_d6"'),
+    "two scenarios in a simulate config": (with_value(HOVER, ("scenario",), ["hover_d1", "hover_d6"]), "scenario", "exactly one"),
     "unknown k_estimate": (with_value(HOVER, ("options", "k_estimate"), "foo"), "options.k_estimate", "measured, oracle"),
     "unknown attitude_derivatives": (with_value(HOVER, ("options", "attitude_derivatives"), "exact"), "options.attitude_derivatives", "filter, zero"),
     "unknown reference kind": (with_value(CUSTOM, ("scenario", "reference", "kind"), "circle"), "scenario.reference.kind", "hover, ellipse, spiral, custom"),
@@ -331,15 +334,17 @@ CASES = {
         "scenario.disturbance.parts[2]", "'noise'", "'z'",
     ),
     # controller options ranges
-    "tilt zero": (with_value(HOVER, ("options", "tilt_limit_deg"), 0.0), "options.tilt_limit_deg", "> 0"),
-    "tilt negative": (with_value(HOVER, ("options", "tilt_limit_deg"), -10.0), "options.tilt_limit_deg"),
-    "tilt above 90": (with_value(HOVER, ("options", "tilt_limit_deg"), 90.5), "options.tilt_limit_deg", "(0, 90]"),
-    "tilt in radians by mistake": (with_value(HOVER, ("options", "tilt_limit_deg"), 180.0), "options.tilt_limit_deg", "(0, 90]"),
-    "rotor speeds equal": (edit(HOVER, options={"rotor_speed_min": 2000.0, "rotor_speed_max": 2000.0}), "options.rotor_speed_min", "options.rotor_speed_max"),
-    "rotor speeds crossed": (edit(HOVER, options={"rotor_speed_min": 500.0, "rotor_speed_max": 100.0}), "options.rotor_speed_min", "options.rotor_speed_max"),
-    "rotor min above the default max": (edit(HOVER, options={"rotor_speed_min": 5000.0}), "options.rotor_speed_min", "options.rotor_speed_max"),
-    "rotor min negative": (edit(HOVER, options={"rotor_speed_min": -1.0}), "options.rotor_speed_min", ">= 0"),
-    "rotor max zero": (edit(HOVER, options={"rotor_speed_max": 0.0}), "options.rotor_speed_max", "> 0"),
+    "tilt zero": (with_value(HOVER, ("limits", "tilt_deg"), 0.0), "limits.tilt_deg", "> 0"),
+    "tilt negative": (with_value(HOVER, ("limits", "tilt_deg"), -10.0), "limits.tilt_deg"),
+    "tilt above 90": (with_value(HOVER, ("limits", "tilt_deg"), 90.5), "limits.tilt_deg", "(0, 90]"),
+    "tilt in radians by mistake": (with_value(HOVER, ("limits", "tilt_deg"), 180.0), "limits.tilt_deg", "(0, 90]"),
+    "tilt_limit_deg of the old dialect": (with_value(HOVER, ("options", "tilt_limit_deg"), 60.0), "options.tilt_limit_deg", "limits.tilt_deg"),
+    "rotor speeds equal": (edit(HOVER, limits={"rotor_speed_min": 2000.0, "rotor_speed_max": 2000.0}), "limits.rotor_speed_min", "limits.rotor_speed_max"),
+    "rotor speeds crossed": (edit(HOVER, limits={"rotor_speed_min": 500.0, "rotor_speed_max": 100.0}), "limits.rotor_speed_min", "limits.rotor_speed_max"),
+    "rotor min above the default max": (edit(HOVER, limits={"rotor_speed_min": 5000.0}), "limits.rotor_speed_min", "limits.rotor_speed_max"),
+    "rotor min negative": (edit(HOVER, limits={"rotor_speed_min": -1.0}), "limits.rotor_speed_min", ">= 0"),
+    "rotor max zero": (edit(HOVER, limits={"rotor_speed_max": 0.0}), "limits.rotor_speed_max", "> 0"),
+    "rotor speeds in options (old dialect)": (edit(HOVER, options={"rotor_speed_max": 2000.0}), "options.rotor_speed_max", "limits.rotor_speed_max"),
     "filter_frequency zero": (edit(HOVER, options={"filter_frequency": 0.0}), "options.filter_frequency", "> 0"),
     "filter_damping negative": (edit(HOVER, options={"filter_damping": -0.9}), "options.filter_damping", "> 0"),
     # disturbance values
@@ -353,8 +358,10 @@ CASES = {
     "preset and gains_file": (edit(HOVER, controller={"gains_file": "g.toml"}), "controller", "exactly one of", "preset", "gains_file"),
     "gains_file missing": (with_value(HOVER, ("controller",), {"gains_file": "no_such_gains.toml"}), "no_such_gains.toml", "does not exist"),
     "column beside gains_file": (with_value(HOVER, ("controller",), {"gains_file": "g.toml", "column": "hover"}), "controller.column"),
-    "seed negative": (with_value(HOVER, ("seed",), -1), "seed", "[0, 4294967295]"),
-    "seed beyond uint32": (with_value(HOVER, ("seed",), 2**32), "seed", "4294967295"),
+    "seed negative": (with_value(HOVER, ("seeds",), [-1]), "seed", "[0, 4294967295]"),
+    "seed beyond uint32": (with_value(HOVER, ("seeds",), [2**32]), "seed", "4294967295"),
+    "seed of the old dialect": (with_value(HOVER, ("seed",), 3), "seed", "seeds = [N]"),
+    "two seeds in a simulate config": (with_value(HOVER, ("seeds",), [0, 1]), "seeds", "one seed"),
 }
 
 
@@ -478,10 +485,10 @@ def test_missing_and_invalid_files(tmp_path):
     bad.write_text("[integration\ndt = 0.001\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_simulate(bad)
-    bad.write_bytes(b"seed = 1\n\xff\xfe = 2\n")  # not UTF-8: tomllib raises UnicodeDecodeError itself
+    bad.write_bytes(b"seeds = 1\n\xff\xfe = 2\n")  # not UTF-8: tomllib raises UnicodeDecodeError itself
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_simulate(bad)
-    bad.write_text("seed = 1\nseed = 2\n")
+    bad.write_text("seeds = 1\nseeds = 2\n")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_simulate(bad)
 
@@ -576,20 +583,20 @@ def test_cli_runs_a_tiny_valid_config(tmp_path, capsys):
 CHOICES = {
     ("controller", "preset"): CONTROLLERS,
     ("controller", "column"): COLUMNS,
-    ("scenario", "name"): SCENARIOS,
     ("options", "k_estimate"): K_ESTIMATES,
     ("options", "attitude_derivatives"): ATTITUDE_DERIVATIVES,
     ("scenario", "reference", "kind"): REFERENCE_KINDS,
     ("metrics", "step_axis"): ("x", "y", "z"),
 }
 PART_CHOICES = {"kind": tuple(PART_KINDS), "axis": AXES}
-INT_KEYS = {("seed",), ("integration", "save_every")}
+INT_KEYS = {("integration", "save_every")}
+SEED_KEYS = {("seeds",)}  # a seed set; a simulate config holds one
 VECTOR_LENGTHS = {"constant": 6, "position": 6, "velocity": 6, "target": 3}  # *_window: 2
-POSITIVE = [("options", "filter_frequency"), ("options", "filter_damping"), ("options", "tilt_limit_deg"),
-            ("options", "rotor_speed_max"), ("integration", "dt"), ("integration", "horizon")]
+POSITIVE = [("options", "filter_frequency"), ("options", "filter_damping"), ("limits", "tilt_deg"),
+            ("limits", "rotor_speed_max"), ("integration", "dt"), ("integration", "horizon")]
 NONNEGATIVE_PART = {"pulse": ("start",), "noise": ("std",)}
 KNOWN_KEYS = {p[-1] for b in BASES.values() for p in key_paths(b)} | set(GAIN_NAMES) | {
-    "rotor_speed_min", "rotor_speed_max", "rotor_limits", "max_error_window", "steady_state_window", "step_axis",
+    "rotor_speed_min", "rotor_speed_max", "rotor_limits", "tilt_deg", "tilt_limit_deg", "seeds", "seed", "max_error_window", "steady_state_window", "step_axis",
     "gains_file", "initial", "position", "velocity", "offset", "amplitude", "frequency", "phase", "rate", "target",
     "yaw", "time", "width", "start", "std", "metrics", "name"}
 WINDOWS = ("mse_window", "max_error_window", "step_window", "steady_state_window")
@@ -627,6 +634,8 @@ def _leaf_kind(path, value):
         return "bool"
     if path in INT_KEYS:
         return "int"
+    if path in SEED_KEYS:
+        return "seeds"
     if isinstance(value, (int, float)):
         return "number"
     if isinstance(value, list):
@@ -644,6 +653,10 @@ def wrong_type_for(draw, path, value):
         return draw(st.one_of(st.text(max_size=5), st.integers(0, 1), st.floats(), st.lists(st.booleans(), max_size=2)))
     if kind == "int":
         return draw(st.one_of(not_a_number, st.floats(allow_nan=False, allow_infinity=False)))
+    if kind == "seeds":  # anything but one integer seed in [0, 2^32 - 1] (or the count 1)
+        return draw(st.one_of(st.text(max_size=5), st.booleans(), st.floats(), st.dates(), st.just([]),
+                              st.lists(st.floats(-10, 10), min_size=1, max_size=3), st.integers(2, 2**63 - 1),
+                              st.lists(st.integers(0, 9), min_size=2, max_size=3)))
     if kind == "number":
         return draw(not_a_number)
     if kind == "vector":
@@ -662,7 +675,8 @@ def wrong_type_for(draw, path, value):
 
 
 def _horizon(base):
-    return base.get("integration", {}).get("horizon", base["scenario"].get("horizon", 40.0) if "name" not in base["scenario"] else 40.0)
+    inline = base["scenario"] if isinstance(base["scenario"], dict) else {}
+    return base.get("integration", {}).get("horizon", inline.get("horizon", 40.0))
 
 
 @st.composite
@@ -717,13 +731,13 @@ def invalid_configs(draw):
         return with_value(base, path, draw(st.floats(max_value=0.0, allow_nan=False, allow_infinity=False))), dotted(path)
     if mutation == "tilt":
         tilt = draw(st.one_of(st.floats(max_value=0.0, allow_nan=False), st.floats(min_value=90.0, exclude_min=True, max_value=1e30)))
-        return edit(base, options={"tilt_limit_deg": tilt}), "options.tilt_limit_deg"
+        return edit(base, limits={"tilt_deg": tilt}), "limits.tilt_deg"
     if mutation == "rotor speeds":
         top = draw(st.floats(1e-3, 1e5))
         low = top + draw(st.floats(0.0, 1e5))
-        return edit(base, options={"rotor_speed_min": low, "rotor_speed_max": top}), "options.rotor_speed_min"
+        return edit(base, limits={"rotor_speed_min": low, "rotor_speed_max": top}), "limits.rotor_speed_min"
     if mutation == "choice":
-        choices = {p: a for p, a in CHOICES.items() if p[:-1] and _has(base, p[:-1]) and (p != ("scenario", "name") or base_name == "hover")}
+        choices = {p: a for p, a in CHOICES.items() if p[:-1] and _has(base, p[:-1])}
         choices |= {(*PART_PATH, i, k): a for i in range(len(parts)) for k, a in PART_CHOICES.items()}
         path = draw(st.sampled_from(sorted(choices, key=str)))
         value = draw(st.text(max_size=12).filter(lambda s: s not in choices[path]))
@@ -742,7 +756,7 @@ def invalid_configs(draw):
         return without(base, (*PART_PATH, i, key)), dotted((*PART_PATH, i))
     # seed out of range (also the fallback for part mutations on the base without parts)
     seed = draw(st.one_of(st.integers(-(2**63), -1), st.integers(2**32, 2**63 - 1)))
-    return with_value(base, ("seed",), seed), "seed"
+    return with_value(base, ("seeds",), [seed]), "seeds"
 
 
 def _has(table, path):

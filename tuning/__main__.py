@@ -14,7 +14,7 @@ def main(argv=None) -> int:
     from tuning.job import run_config
 
     try:
-        run_config(args.config, args.out, resume=args.resume, report=False if args.no_report else None)
+        run_config(args.config, args.out, resume=args.resume, report=False if args.no_report else None, max_rollouts=args.max_rollouts)
     except ConfigError as exc:
         print(f"python -m tuning: error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR

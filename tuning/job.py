@@ -411,11 +411,12 @@ def random_search(cfg: TuningConfig, n_candidates: int, n_validate: int, *, prob
     }
 
 
-def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None = None, log: Callable = print) -> Result:
+def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None = None, log: Callable = print,
+               max_rollouts: int | None = None) -> Result:
     """``quadjax tune PATH``: parse and validate the config (raising ConfigError before any compile), then run."""
     from tuning.config import load_tuning
 
-    cfg = load_tuning(path)
+    cfg = load_tuning(path, max_rollouts)
 
     def flushed(*args):
         log(*args)

@@ -98,8 +98,8 @@ def parse_scenarios(top: dict, kind: str) -> tuple:
             raise ConfigError(f"scenario: an inline scenario table applies to simulate configs; a {kind} names scenarios from "
                               f"{', '.join(scenario_names())}")
         if "name" in value:
-            raise ConfigError(f"scenario.name is not a key here: give the name as scenario = {show(value['name'])}"
-                              " (or an inline scenario table without name)")
+            raise ConfigError(f"scenario.name is not a key here: give the name as scenario = {show(value['name'])}, "
+                              "or an inline scenario table (reference, horizon, disturbance, ...) without name")
         return (parse_scenario(value, "inline", "scenario"),)
     names = read_names(top, "scenario", "", scenario_names(), single=kind in ("simulate", "study"), what="scenarios")
     return tuple(load_scenario(n) for n in names)
@@ -119,7 +119,7 @@ def read_seed_set(value, where: str, max_count: int, what: str = "") -> tuple:
     """A count N (seeds 0..N-1), a list of distinct integers, or {first = F, count = N}; at most ``max_count`` seeds."""
     if isinstance(value, dict):
         check_keys(value, ("first", "count"), where, required=("count",))
-        first = read_int(value, "first", where, 0, maximum=MAX_SEED, what="(seeds are uint32)")
+        first = read_int(value, "first", where, 0, maximum=MAX_SEED, what="(seeds are uint32: at most 2^32 - 1)")
         count = read_int(value, "count", where, 0, minimum=1, maximum=max_count, what=what)
         if first + count - 1 > MAX_SEED:
             raise ConfigError(f"{where}: seeds must be at most {MAX_SEED} (seeds are uint32), got first + count - 1 = {first + count - 1}")
@@ -130,7 +130,7 @@ def read_seed_set(value, where: str, max_count: int, what: str = "") -> tuple:
         if len(value) > max_count:
             raise ConfigError(f"{where} holds {len(value)} seeds, more than {max_count}{' ' + what if what else ''}")
         for n, s in enumerate(value):
-            check_int(s, dotted(where, n), maximum=MAX_SEED, what="(seeds are uint32)")
+            check_int(s, dotted(where, n), maximum=MAX_SEED, what="(seeds are uint32: at most 2^32 - 1)")
         twice = sorted({s for s in value if value.count(s) > 1})
         if twice:
             raise ConfigError(f"{where} lists seed {twice[0]} twice; got {show(value)}")
@@ -142,7 +142,8 @@ def read_seed_set(value, where: str, max_count: int, what: str = "") -> tuple:
 
 def parse_seeds(top: dict, kind: str, max_count: int) -> tuple:
     """Top-level ``seeds`` of a simulate (one seed, default 0) or sweep config (default 1: seed 0)."""
-    seeds = read_seed_set(top.get("seeds", 1), "seeds", max_count, "(memory.max_rollouts)" if kind != "simulate" else "")
+    what = "(memory.max_rollouts)" if kind != "simulate" else "(a simulate config runs one seed, e.g. seeds = [3])"
+    seeds = read_seed_set(top.get("seeds", 1), "seeds", max_count, what)
     if kind == "simulate" and len(seeds) != 1:
         raise ConfigError(f"seeds: a simulate config runs one seed (e.g. seeds = [3]); got {show(top['seeds'])}")
     return seeds
@@ -225,7 +226,9 @@ def parse_limits(top: dict) -> Limits:
         if low >= high:
             raise ConfigError(f"{where}.rotor_speed_min ({low}) must be < {where}.rotor_speed_max ({high})")
         speeds = (low, high)
-    tilt = read_number(table, "tilt_deg", where, DEFAULTS["limits.tilt_deg"], positive=True, maximum=90.0, what=" deg")
+    tilt = read_number(table, "tilt_deg", where, DEFAULTS["limits.tilt_deg"], positive=True)
+    if tilt > 90.0:
+        raise ConfigError(f"{where}.tilt_deg must be in (0, 90] deg, got {show(table['tilt_deg'])}")
     return Limits(speeds, math.radians(tilt))
 
 
@@ -308,6 +311,8 @@ def parse_memory(top: dict, kind: str, max_rollouts: int | None = None) -> Memor
     table = check_keys(top.get(where, {}), keys, where, moved={"budget_mb": "memory.budget_mb applies to sweeps and studies"})
     budget = read_number(table, "budget_mb", where, float(DEFAULT_MEMORY_BUDGET_MB), positive=True, maximum=1e9, what=" MB")
     limit = read_int(table, "max_rollouts", where, DEFAULTS["memory.max_rollouts"], minimum=1, maximum=10**15)
+    if max_rollouts is not None and (isinstance(max_rollouts, bool) or not isinstance(max_rollouts, int) or max_rollouts < 1):
+        raise ConfigError(f"--max-rollouts must be an integer >= 1, got {max_rollouts!r}")
     return Memory(budget, max_rollouts if max_rollouts is not None else limit)
 
 

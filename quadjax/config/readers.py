@@ -8,6 +8,7 @@ Counts go through ``read_int``, whose upper bound says what it is.
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from pathlib import Path
@@ -34,11 +35,11 @@ def show(value) -> str:
     if isinstance(value, float):
         return "nan" if math.isnan(value) else ("inf" if value == math.inf else ("-inf" if value == -math.inf else repr(value)))
     if isinstance(value, str):
-        return '"' + value.replace('"', '\\"') + '"'
+        return json.dumps(value)  # a TOML basic string; escapes line breaks and non-ASCII, so the message stays one line
     if isinstance(value, list):
         return "[" + ", ".join(show(v) for v in value) + "]"
     if isinstance(value, dict):
-        return "{" + ", ".join(f"{k} = {show(v)}" for k, v in value.items()) + "}"
+        return "{" + ", ".join(f"{k if str(k).isidentifier() else json.dumps(str(k))} = {show(v)}" for k, v in value.items()) + "}"
     return repr(value)
 
 
@@ -99,6 +100,8 @@ def check_int(value, name: str, *, minimum: int = 0, maximum: int | None = None,
     """A whole number in [minimum, maximum]; ``what`` says what the upper bound is (``"(steps in int32)"``)."""
     if not isinstance(value, int) or isinstance(value, bool) or value < minimum or (maximum is not None and value > maximum):
         bounds = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        if maximum is not None and isinstance(value, int) and not isinstance(value, bool) and value < minimum:
+            bounds = f">= {minimum} (in [{minimum}, {maximum}])"
         raise ConfigError(f"{name} must be an integer {bounds}{' ' + what if what else ''}, got {show(value)}")
     return value
 
