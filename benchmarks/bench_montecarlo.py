@@ -40,7 +40,8 @@ def main() -> None:
     args = parser.parse_args()
 
     table = load_toml(REPO / "configs" / "studies" / "hover_d6_distribution.toml")
-    table.update(controllers=[args.controller], trials=args.trials, integration={"horizon": args.horizon})
+    table.update(controller={"preset": [args.controller]}, integration={"horizon": args.horizon})
+    table["sampling"] = {**table.get("sampling", {}), "trials": args.trials}
     if args.horizon < 40.0:
         h = args.horizon
         table["metrics"] = {"mse_window": [h / 2, h], "max_error_window": [h / 2, h], "step_window": [0.0, h], "steady_state_window": [h / 2, h]}

@@ -22,6 +22,7 @@ import io
 import itertools
 import math
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -91,7 +92,7 @@ class Sweep:
         return len(self.controllers) * len(self.scenarios) * len(self.points) * len(self.seeds)
 
 
-def _grid_values(entry: dict, where: str, max_points: int) -> tuple:
+def _grid_values(entry: dict, where: str, room: "Callable[[str, int], None]") -> tuple:
     given = [k for k in ("values", "linspace", "logspace") if k in entry]
     if len(given) != 1:
         raise ConfigError(f"{where} needs exactly one of values, linspace = [min, max, n], logspace = [min, max, n] (or range with sampling)")
@@ -103,14 +104,16 @@ def _grid_values(entry: dict, where: str, max_points: int) -> tuple:
         values = tuple(check_number(v, f"{where}.values[{n}]") for n, v in enumerate(spec))
         if len(set(values)) != len(values):
             raise ConfigError(f"{where}.values holds a value twice; got {show(spec)}")
+        room(f"{where}.values", len(values))
         return values
     if not (isinstance(spec, list) and len(spec) == 3):
         raise ConfigError(f"{where}.{key} must be [min, max, n]; got {show(spec)}")
     low = check_number(spec[0], f"{where}.{key}[0] (min)")
     high = check_number(spec[1], f"{where}.{key}[1] (max)")
     n = spec[2]
-    if not is_finite(n) or not float(n).is_integer() or not 1 <= n <= max_points:
-        raise ConfigError(f"{where}.{key}: n must be an integer in [1, {max_points}] (memory.max_rollouts; an empty grid is not allowed); got {show(n)}")
+    if not is_finite(n) or not float(n).is_integer() or n < 1:
+        raise ConfigError(f"{where}.{key}: n must be an integer >= 1 (an empty grid is not allowed); got {show(n)}")
+    room(f"{where}.{key}", int(n))  # refuses a grid too large for memory.max_rollouts before its values exist
     if low > high:
         raise ConfigError(f"{where}.{key}: min ({low}) must be <= max ({high})")
     if key == "logspace":
@@ -120,7 +123,7 @@ def _grid_values(entry: dict, where: str, max_points: int) -> tuple:
     return tuple(float(v) for v in np.linspace(low, high, int(n)))
 
 
-def _parse_varied(entry, where: str, method: str, max_points: int) -> Varied:
+def _parse_varied(entry, where: str, method: str, room) -> Varied:
     if not isinstance(entry, dict):
         raise ConfigError(f"{where} must be a table ([[vary]])")
     check_keys(entry, VARY_KEYS, where, required=("gain",))
@@ -135,7 +138,7 @@ def _parse_varied(entry, where: str, method: str, max_points: int) -> Varied:
         for key in ("range", "log"):
             if key in entry:
                 raise ConfigError(f"{where}.{key} is for sampling.method = random, lhs or sobol; with grid use values, linspace or logspace")
-        values = _grid_values(entry, where, max_points)
+        values = _grid_values(entry, where, room)
         if any(v < 0 for v in values) or (gain in ("c_i", "delta") and any(v <= 0 for v in values)):
             raise ConfigError(f"{where}: gain values must be >= 0 ({gain} > 0); got {list(values)}")
         return Varied(gain, axes, values)
@@ -209,7 +212,21 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
         raise ConfigError("vary must be a non-empty array of tables ([[vary]] with gain = ...)")
     if len(vary) > 64:
         raise ConfigError(f"vary: at most 64 varied gains; got {len(vary)}")
-    varied = tuple(_parse_varied(v, f"vary[{n}]", method, memory.max_rollouts) for n, v in enumerate(vary))
+    fixed = len(controllers.labels) * len(scenarios) * len(seeds)  # rollouts per gain point
+    size = {"points": 1}
+
+    def room(key: str, n: int) -> None:
+        """Refuse, before any value is built, a grid axis that takes the job past memory.max_rollouts."""
+        if fixed * size["points"] * n > memory.max_rollouts:
+            raise ConfigError(f"{key}: n = {n:,} makes the job at least {fixed * size['points'] * n:,} rollouts "
+                              f"(controllers x scenarios x points x seeds), more than memory.max_rollouts = {memory.max_rollouts:,}; "
+                              "shrink the grid or raise memory.max_rollouts (or --max-rollouts)")
+
+    varied = []
+    for n, v in enumerate(vary):
+        varied.append(_parse_varied(v, f"vary[{n}]", method, room))
+        size["points"] *= len(varied[-1].values) if varied[-1].values is not None else 1
+    varied = tuple(varied)
     labels = [v.label for v in varied]
     for v, other in itertools.combinations(varied, 2):
         if v.gain == other.gain and set(v.axes) & set(other.axes) or (v.gain == other.gain == "delta"):

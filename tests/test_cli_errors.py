@@ -52,7 +52,7 @@ BAD_CONFIGS = {
     "window outside the horizon": (
         hover_with("mse_window = [20.0, 30.0]", "mse_window = [20.0, 50.0]"), "metrics.mse_window", "horizon",
     ),
-    "unknown key": (hover_with("rotor_limits = false", "rotor_limits = false\nrotor_limit = true"), "options.rotor_limit", "allowed keys"),
+    "unknown key": (hover_with("filter_damping = 0.9", "filter_damping = 0.9\nrotor_limit = true"), "options.rotor_limit", "allowed keys"),
 }
 
 

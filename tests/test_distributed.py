@@ -29,10 +29,11 @@ REPO = Path(__file__).resolve().parent.parent
 TIMEOUT = 240
 
 CONFIG = """\
-controllers = ["IAIBSMC"]
-scenarios = ["hover_d6"]
+scenario = ["hover_d6"]
 seeds = 2
 keep = ["mse_x", "overshoot", "peak_tilt"]
+[controller]
+preset = ["IAIBSMC"]
 [integration]
 horizon = 0.2
 [metrics]

@@ -34,10 +34,11 @@ from conftest import CompileCounter
 REPO = Path(__file__).resolve().parent.parent
 
 CONFIG = """\
-controllers = ["IAIBSMC"]
-scenarios = ["hover_d6"]
+scenario = ["hover_d6"]
 seeds = 5
 keep = ["mse_x", "max_error_x", "peak_tilt"]
+[controller]
+preset = ["IAIBSMC"]
 [integration]
 horizon = 0.3
 [metrics]

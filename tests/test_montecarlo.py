@@ -60,9 +60,9 @@ def write_toml(path: Path, table: dict) -> Path:
 
 HORIZON = 0.3
 TINY = {
-    "controllers": ["IAIBSMC", "AIBC"],
+    "controller": {"preset": ["IAIBSMC", "AIBC"]},
     "scenario": "hover_d6",
-    "trials": 3,
+    "sampling": {"trials": 3},
     "integration": {"horizon": HORIZON},
     "metrics": {"mse_window": [0.1, 0.3], "step_window": [0.0, 0.3]},
     "memory": {"budget_mb": 0.25},
@@ -90,7 +90,7 @@ N_DRAWS = 40_000
 
 
 def test_vehicle_spreads_have_the_configured_statistics():
-    study = mc.parse_study(study_table(trials=N_DRAWS, uncertainty={
+    study = mc.parse_study(study_table(sampling={"trials": N_DRAWS}, uncertainty={
         "distribution": "uniform", "mass": 10, "inertia_x": {"distribution": "normal", "spread": 20}, "arm_length": 30,
         "thrust_coefficient": {"distribution": "normal", "spread": 5},
     }))
@@ -118,7 +118,7 @@ def test_vehicle_spreads_have_the_configured_statistics():
 
 def test_random_disturbance_parts_and_initial_offsets_have_the_configured_statistics():
     study = mc.parse_study(study_table(
-        trials=N_DRAWS,
+        sampling={"trials": N_DRAWS},
         uncertainty={"initial": {"distribution": "normal", "position": [0.1, 0.0, 0.0, 0.0, 0.0, 0.02]}},
         disturbance=[{"kind": "pulse", "axis": "x", "amplitude": {"normal": [1.0, 0.5]}, "start": {"uniform": [15.0, 25.0]}},
                      {"kind": "noise", "axis": "y", "std": 2.0}],
@@ -142,14 +142,14 @@ def test_random_disturbance_parts_and_initial_offsets_have_the_configured_statis
 
 
 def test_draws_are_reproducible_and_shared_across_intensities():
-    table = study_table(kind="intensity", trials=50, seed=5, uncertainty={"mass": 10, "inertia": {"distribution": "normal", "spread": 5}},
+    table = study_table(kind="intensity", sampling={"trials": 50, "seed": 5}, uncertainty={"mass": 10, "inertia": {"distribution": "normal", "spread": 5}},
                         intensity={"parameter": "spread", "values": [0.0, 10.0, 20.0]})
     a, b = mc.draw_trials(mc.parse_study(table)), mc.draw_trials(mc.parse_study(table))
     np.testing.assert_array_equal(a.vehicles.mass, b.vehicles.mass)
     mass = np.asarray(a.vehicles.mass) / PAPER_VEHICLE.mass - 1.0
     np.testing.assert_array_equal(mass[0], 0.0)  # spread 0: nominal exactly
     np.testing.assert_allclose(mass[2], 2 * mass[1], rtol=1e-12)  # the same base draw, twice the spread
-    other = mc.draw_trials(mc.parse_study({**table, "seed": 6}))
+    other = mc.draw_trials(mc.parse_study({**table, "sampling": {"trials": 50, "seed": 6}}))
     assert not np.allclose(other.vehicles.mass, a.vehicles.mass)
     assert len(set(a.seeds.tolist())) == 50
 
@@ -188,9 +188,9 @@ BAD = {
     "unknown rotor": (study_table(actuators={"fault": {"rotor": 5}}), ["actuators.fault.rotor"]),
     "negative sensor noise": (study_table(sensors={"position_std": -1.0}), ["sensors.position_std", ">= 0"]),
     "unknown key": (study_table(wind={"gusts": True}), ["wind.gusts", "allowed keys"]),
-    "unknown controller": (study_table(controllers=["PID"]), ["controllers", "PID"]),
+    "unknown controller": (study_table(controller={"preset": ["PID"]}), ["controller.preset", "PID"]),
     "unknown scenario": (study_table(scenario="hover_d9"), ["scenario", "hover_d9"]),
-    "trials 0": (study_table(trials=0), ["trials"]),
+    "trials 0": (study_table(sampling={"trials": 0}), ["trials"]),
     "unknown ecdf metric": (study_table(plots={"ecdf": ["mse_q"]}), ["plots.ecdf", "mse_q"]),
     "noise hold not whole steps": (study_table(sensors={"position_std": 0.01, "noise_hold": 0.0015}), ["sensors.noise_hold", "whole number"]),
 }
@@ -282,8 +282,8 @@ def synthetic_results(study, rng):
 
 
 def test_tables_from_synthetic_results(tmp_path, rng):
-    table = study_table(trials=40, failure={"diverged": True, "tilt_deg": 5.0, "above": {"max_error_x": 2.0}},
-                        output={"envelope_points": 30})
+    table = study_table(sampling={"trials": 40}, failure={"diverged": True, "tilt_deg": 5.0, "above": {"max_error_x": 2.0}},
+                        plots={"envelope_points": 30})
     study = mc.parse_study(table)
     results = synthetic_results(study, rng)
     written, analysis = mc.write_results(study, results, tmp_path)
@@ -316,7 +316,7 @@ def test_tables_from_synthetic_results(tmp_path, rng):
 
 
 def test_intensity_tables_from_synthetic_results(tmp_path, rng):
-    study = mc.parse_study(study_table(kind="intensity", trials=30, intensity={"parameter": "delay", "values": [0, 4, 8, 12]}))
+    study = mc.parse_study(study_table(kind="intensity", sampling={"trials": 30}, intensity={"parameter": "delay", "values": [0, 4, 8, 12]}))
     results = synthetic_results(study, rng)
     labels = mc.rollout_labels(study, results["index"])
     results["diverged"] = rng.random(study.n_rollouts) < np.array([0.0, 0.2, 0.6, 1.0])[labels[1]]  # rising with the delay
@@ -335,8 +335,8 @@ def test_intensity_tables_from_synthetic_results(tmp_path, rng):
 
 # --- real runs -----------------------------------------------------------------------------------
 
-ZERO = study_table(trials=3, uncertainty={"mass": 0, "inertia": 0, "arm_length": 0, "initial": {"position": 0.0}},
-                   output={"envelope_points": 10})
+ZERO = study_table(sampling={"trials": 3}, uncertainty={"mass": 0, "inertia": 0, "arm_length": 0, "initial": {"position": 0.0}},
+                   plots={"envelope_points": 10})
 
 
 @pytest.fixture(scope="module")
@@ -392,7 +392,7 @@ def test_same_seed_same_tables_and_resume_after_an_interruption(zero_run, tmp_pa
     for name in ("trials.csv", "summary.csv", "failure.csv", "envelope.csv", "summary.md"):
         assert (out / name).read_bytes() == (ref_out / name).read_bytes(), name
     # Another seed draws other noise: the tables differ.
-    other = write_toml(tmp_path / "other.toml", {**ZERO, "seed": 1})
+    other = write_toml(tmp_path / "other.toml", {**ZERO, "sampling": {**ZERO["sampling"], "seed": 1}})
     mc.run_study(other, tmp_path / "other", progress=False)
     assert (tmp_path / "other" / "trials.csv").read_bytes() != (ref_out / "trials.csv").read_bytes()
 

@@ -32,8 +32,8 @@ from conftest import CompileCounter
 
 # A valid, tiny sweep: 1 controller x 1 scenario x 2 points x 2 seeds, 0.2 s horizon.
 BASE = {
-    "controllers": ["IAIBSMC"],
-    "scenarios": ["hover_d1"],
+    "controller": {"preset": ["IAIBSMC"]},
+    "scenario": ["hover_d1"],
     "seeds": 2,
     "keep": ["mse_x", "peak_tilt"],
     "integration": {"horizon": 0.2},
@@ -106,8 +106,8 @@ BAD = {
     "memory too small for one rollout": (edit(memory={"budget_mb": 0.01}), ["memory.budget_mb", "too small for one rollout"]),
     "unknown top-level key": (edit(colour="red"), ["'colour'", "allowed keys"]),
     "unknown metric in keep": (edit(keep=["mse_x", "mse_q"]), ["keep", "mse_q"]),
-    "unknown controller": (edit(controllers=["IAIBSMC", "PID"]), ["controllers", "PID"]),
-    "unknown scenario": (edit(scenarios=["hover_d9"]), ["scenarios", "hover_d9", "hover_d6"]),
+    "unknown controller": (edit(controller={"preset": ["IAIBSMC", "PID"]}), ["controller.preset", "PID"]),
+    "unknown scenario": (edit(scenario=["hover_d9"]), ["scenario", "hover_d9", "hover_d6"]),
     "unknown sampling method": (edit(sampling={"method": "halton", "budget": 4}), ["sampling.method", "sobol"]),
     "unknown key in vary": (edit(vary=vary({"gain": "k", "value": [1.0]})), ["vary[0].value"]),
     "unknown axis": (edit(vary=vary({"gain": "k", "axes": ["w"], "values": [1.0]})), ["vary[0].axes"]),
@@ -339,7 +339,7 @@ def check_tables(sweep, out: Path) -> dict:
 def test_tables_from_synthetic_results_with_partial_divergence(tmp_path, rng):
     # Two controllers, two scenarios, a 3 x 2 grid, 5 seeds; metrics and divergence drawn at
     # random (some points lose a few seeds, one loses all of them in one scenario).
-    table = edit(controllers=["AIBC", "IAIBSMC"], scenarios=["hover_d1", "hover_d6"], seeds=5,
+    table = edit(controller={"preset": ["AIBC", "IAIBSMC"]}, scenario=["hover_d1", "hover_d6"], seeds=5,
                  keep=["mse_x", "overshoot", "peak_tilt"], objective={"metric": "peak_tilt", "statistic": "p95"},
                  vary=vary({"gain": "c_i", "axes": ["x"], "values": [0.5, 1.0, 2.0]}, {"gain": "delta", "values": [0.02, 0.05]}))
     sweep = parse_sweep(table)
@@ -379,7 +379,7 @@ def test_aggregates_ignore_rollout_order(tmp_path, rng):
 def diverging_sweep(tmp_path_factory):
     """A real sweep (0.2 s) whose chunks mix healthy points with one that diverges (k = 5000 on every axis)."""
     tmp = tmp_path_factory.mktemp("diverging")
-    table = edit(controllers=["IAIBSMC", "AIBC"], scenarios=["hover_d1", "hover_d6"], seeds=2,
+    table = edit(controller={"preset": ["IAIBSMC", "AIBC"]}, scenario=["hover_d1", "hover_d6"], seeds=2,
                  vary=vary({"gain": "k", "values": [1.0, 5000.0]}, {"gain": "lambda_i", "axes": ["x", "y"], "values": [0.3, 0.8]}),
                  memory={"budget_mb": 0.5})
     path = write_toml(tmp / "diverging.toml", table)

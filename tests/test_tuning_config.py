@@ -60,10 +60,14 @@ CASES = {
     "tied axes with different initial values": (lambda t: t["parameters"]["k"].update({"axes": ["x z"]}), "parameters.k.axes"),
     "unknown optimizer": (lambda t: t["optimizer"].update({"name": "newton"}), "optimizer.name"),
     "unknown loss key": (lambda t: t["loss"].update({"mse_weigth": 1.0}), "loss.mse_weigth"),
-    "unknown scenario": (lambda t: t["loss"].update({"scenarios": {"hover_d7": 1.0}}), "loss.scenarios.hover_d7"),
-    "window past the horizon": (lambda t: t["integration"].update({"horizon": 25.0}), "loss.mse_window"),
+    "unknown scenario": (lambda t: t.update({"scenario": ["hover_d7"]}), 'scenario: unknown scenario "hover_d7"'),
+    "weight of a scenario the job does not run": (lambda t: t["loss"].update({"scenario_weights": {"hover_d1": 1.0}}),
+                                                  "loss.scenario_weights.hover_d1"),
+    "loss.scenarios of the old dialect": (lambda t: t["loss"].update({"scenarios": {"hover_d6": 1.0}}), "loss.scenario_weights"),
+    "window past the horizon": (lambda t: t["integration"].update({"horizon": 25.0}), "metrics.mse_window"),
     "cvar above one": (lambda t: t["loss"].update({"cvar": 1.5}), "loss.cvar"),
-    "actuator penalty without limits": (lambda t: t["options"].update({"rotor_limits": False}), "loss.actuator_weight"),
+    "actuator penalty without limits": (lambda t: [t["limits"].pop(k) for k in ("rotor_speed_min", "rotor_speed_max")],
+                                        "loss.actuator_weight"),
     "segment in forward mode": (lambda t: t["gradient"].update({"segment": 100}), "gradient.segment"),
 }
 

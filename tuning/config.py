@@ -142,7 +142,7 @@ def _axis_groups(value, where: str) -> list:
             if n not in AXES:
                 raise ConfigError(f"{where}: unknown axis {n!r}; axes: {', '.join(AXES)}")
             if n in used:
-                raise ConfigError(f"{where}: axis {n!r} appears in two groups")
+                raise ConfigError(f"{where}: axis {n!r} appears twice (in two groups)")
             used.add(n)
         groups.append(tuple(AXES.index(n) for n in names))
     return groups
@@ -311,7 +311,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
     tilt_limit_deg = math.degrees(options.tilt_limit)
     actuator_weight = read_number(loss, "actuator_weight", "loss", 0.0, nonnegative=True)
     if actuator_weight > 0 and not options.rotor_limits:
-        raise ConfigError("loss.actuator_weight acts on the rotor-speed limits; set options.rotor_limits = true (or the weight to 0)")
+        raise ConfigError("loss.actuator_weight acts on the rotor-speed limits; give limits.rotor_speed_max (or set the weight to 0)")
     tilt_penalty = read_number(loss, "tilt_penalty_deg", "loss", tilt_limit_deg, positive=True)
     if tilt_penalty > 90:
         raise ConfigError(f"loss.tilt_penalty_deg must be in (0, 90], got {tilt_penalty}")

@@ -71,11 +71,11 @@ def parse_controller(top: dict, kind: str, base_dir: Path = Path(".")) -> Contro
     where = "controller"
     table = check_keys(top.get(where, {}), ("preset", "column", "gains_file"), where,
                        moved={"presets": "use controller.preset (a name or a list)"})
+    if "gains_file" in table and kind in MULTI:
+        raise ConfigError(f"{where}.gains_file applies to simulate and tune configs; a {kind} runs presets (controller.preset)")
     if ("preset" in table) == ("gains_file" in table):
         raise ConfigError(f"{where} needs exactly one of 'preset' ({', '.join(CONTROLLERS)}) or 'gains_file' (a path)")
     if "gains_file" in table:
-        if kind in MULTI:
-            raise ConfigError(f"{where}.gains_file applies to simulate and tune configs; a {kind} runs presets (controller.preset)")
         if "column" in table:  # it would be silently ignored
             raise ConfigError(f"{where}.column applies to a preset only; a gains file holds one gain set")
         path = read_path(table, "gains_file", where, base_dir)
@@ -127,13 +127,14 @@ def read_seed_set(value, where: str, max_count: int, what: str = "") -> tuple:
     if isinstance(value, list):
         if not value:
             raise ConfigError(f"{where} must hold at least one seed (got none)")
-        if len(value) > max_count:
-            raise ConfigError(f"{where} holds {len(value)} seeds, more than {max_count}{' ' + what if what else ''}")
+        seen = set()
         for n, s in enumerate(value):
             check_int(s, dotted(where, n), maximum=MAX_SEED, what="(seeds are uint32: at most 2^32 - 1)")
-        twice = sorted({s for s in value if value.count(s) > 1})
-        if twice:
-            raise ConfigError(f"{where} lists seed {twice[0]} twice; got {show(value)}")
+            if s in seen:
+                raise ConfigError(f"{where} lists seed {s} twice; got {show(value)}")
+            seen.add(s)
+        if len(value) > max_count:
+            raise ConfigError(f"{where} holds {len(value)} seeds, more than {max_count}{' ' + what if what else ''}")
         return tuple(value)
     if isinstance(value, int) and not isinstance(value, bool):
         return tuple(range(check_int(value, where, minimum=1, maximum=max_count, what=what)))
