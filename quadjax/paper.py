@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.config import CONTROLLERS, load_gains_file, load_preset, load_scenario
+from quadjax.config import CONTROLLERS, default_windows, load_gains_file, load_preset, load_scenario
 from quadjax.control import Gains
 from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import SimulationOptions, TrajectorySample, make_timing, simulate_batch
@@ -86,14 +86,14 @@ def run_scenarios(controllers: dict, scenarios, horizon: float, seeds: int, save
     specs = [load_scenario(name) for name in scenarios]
     n_steps = round(horizon / dt)
     clip = lambda w: (min(w[0], horizon - dt), min(w[1], horizon))
-    defaults = specs[0].metrics
+    defaults = default_windows(horizon, specs[0].metrics)  # the one place defaults live (quadjax.config.library)
     windows = windows or {}
     timing = make_timing(
         dt,
-        mse=clip(windows.get("mse", defaults.get("mse_window", (20.0, 30.0)))),
-        max_error=clip(windows.get("max_error", (0.0, horizon))),
-        step=clip(windows.get("step", defaults.get("step_window", (0.0, horizon)))),
-        steady_state=clip(windows.get("steady_state", (max(horizon - 5.0, 0.0), horizon))),
+        mse=clip(windows.get("mse", defaults["mse_window"])),
+        max_error=clip(windows.get("max_error", defaults["max_error_window"])),
+        step=clip(windows.get("step", defaults["step_window"])),
+        steady_state=clip(windows.get("steady_state", defaults["steady_state_window"])),
         horizon=horizon,
     )
     options = SimulationOptions(n_steps=n_steps, save_every=save_every)

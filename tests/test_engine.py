@@ -315,7 +315,7 @@ def test_folder_made_before_a_preset_was_edited_is_refused(tmp_path, reference, 
     shutil.copytree(REPO / "configs", configs)
     preset = configs / "presets" / "iaibsmc.toml"
     preset.write_text(preset.read_text().replace("lambda_next = 5.0", "lambda_next = 4.0", 1))
-    monkeypatch.setattr(quadjax.config, "CONFIG_DIR", configs)
+    monkeypatch.setattr(quadjax.config.library, "CONFIG_DIR", configs)  # where the presets and scenarios are read
     with pytest.raises(ConfigError, match="holds results of a different config"):
         run_sweep(path, ref_out, resume=True, progress=False)
 

@@ -7,17 +7,20 @@ seeds that overlap the training seeds, windows outside the horizon.
 
 Tables (see ``configs/tuning/iaibsmc_hover_d6.toml`` for a commented example):
 
-    [controller]   preset + column, or gains_file: the initial gains (as in a simulate config)
-    [options]      the controller options (rotor limits, tilt limit, ...), as in a simulate config
+    [controller]   preset + column, or gains_file: the initial gains (the shared block, docs/config.md)
+    scenario       the loss's scenarios: a name or a list (default hover_d6)
+    [options]      the controller options, [limits] rotor speeds and tilt: the shared blocks
     [integration]  dt, horizon (default: the end of the latest loss window)
+    [metrics]      the loss's mse_window and max_error_window (default: each scenario's, and the MSE window)
     [parameters.NAME]  one table per tuned gain family: axes, bounds, transform, init
-    [loss]         scenarios and their weights, axis weights, windows, penalty weights, cvar
+    [loss]         scenario_weights, axis weights, penalty weights, cvar
     [seeds]        train, validation, test (each {first, count} or a list), batch, shuffle_seed
     [optimizer]    name, learning_rate, schedule, clip_norm, steps, validate_every, patience
     [gradient]     mode (forward | reverse), segment
     [checkpoint]   every
     [output]       dir
     [report]       enabled, scenarios, seeds, save_every
+    [memory]       max_rollouts (the job's training and validation rollouts; --max-rollouts)
 """
 
 from __future__ import annotations
@@ -120,6 +123,7 @@ class TuningConfig:
     report: ReportConfig
     fingerprint: str  # hash of everything that determines the optimisation (for --resume)
     source: dict = dataclasses.field(repr=False, compare=False, default_factory=dict)
+    n_rollouts: int = 0  # training and validation rollouts at most (early stopping can end sooner)
 
 
 # --- pieces ----------------------------------------------------------------------------------
@@ -370,7 +374,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         mse_windows=tuple(mse_windows), max_error_windows=tuple(max_windows), terms=terms, train_saturation=train_saturation,
         train_seeds=train, validation_seeds=validation, test_seeds=test, batch=batch, shuffle_seed=shuffle,
         optimizer=optimizer, gradient=mode, segment=segment, checkpoint_every=every, output_dir=Path(out_dir),
-        report=rep, fingerprint=fingerprint, source=table,
+        report=rep, fingerprint=fingerprint, source=table, n_rollouts=n_rollouts,
     )
 
 

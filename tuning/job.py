@@ -422,4 +422,7 @@ def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None 
         log(*args)
         sys.stdout.flush()  # progress of a long job shows up at once in a log file too
 
+    flushed(f"tune: at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
+            f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps)")
+
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)
