@@ -50,7 +50,7 @@ def main() -> None:
             table.pop(key, None)
         table["uncertainty"] = {k: v for k, v in table["uncertainty"].items() if k not in ("thrust_coefficient", "drag_coefficient")}
     if args.no_envelope:
-        table["output"] = {"envelope_points": 0}
+        table["plots"] = {**table.get("plots", {}), "envelope_points": 0}
     if args.budget_mb:
         table["memory"] = {"budget_mb": args.budget_mb}
     study = mc.parse_study(table)

@@ -46,6 +46,9 @@ OLD_TOP_KEYS = {  # the old dialect's top-level keys -> their replacement
     "scenarios": "use scenario = [\"hover_d6\", ...]",
     "seed": "use seeds = [N] (simulate) or sampling.seed (a study's draws)",
     "trials": "use sampling.trials",
+    # keys that do not apply to a kind (check_top uses an entry only where the kind does not allow the key)
+    "seeds": "a study draws its trials from sampling.seed (and sampling.trials per controller)",
+    "memory": "[memory] applies to sweeps, studies and tuning jobs; a simulate config runs one rollout",
 }
 
 
