@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import sys
 import time
 import tomllib
 from pathlib import Path
@@ -82,7 +83,7 @@ def no_job(monkeypatch):
         raise AssertionError("a job started for a config that should have been refused")
 
     monkeypatch.setattr(quadjax.sweep, "run_job", forbidden)
-    monkeypatch.setattr(quadjax.montecarlo, "run_job", forbidden)
+    monkeypatch.setattr(sys.modules["quadjax.montecarlo.run"], "run_job", forbidden)  # the module, not the function run
     monkeypatch.setattr(quadjax.simulate, "simulate_batch", forbidden)
     monkeypatch.setattr(tuning.job, "Problem", forbidden)
 

@@ -1,0 +1,86 @@
+"""A study as an engine job: the inputs of each chunk of rollouts, the run, and ``run_study`` for
+the command line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadjax.closed_loop import Scenario
+from quadjax.config import load_preset, load_scenario
+from quadjax.engine import Job, run_job
+from quadjax.params import PAPER_VEHICLE
+from quadjax.montecarlo.sampling import Trials, draw_trials
+from quadjax.montecarlo.spec import METRICS, Study, load_study
+from quadjax.montecarlo.analysis import Analysis
+from quadjax.montecarlo.report import write_results
+
+
+# --- the job -----------------------------------------------------------------------------------
+
+
+def rollout_labels(study: Study, indices: np.ndarray):
+    """(controller, level, trial) of global rollout indices (trial fastest)."""
+    return np.unravel_index(np.asarray(indices), study.shape)
+
+
+def tracking_error(saved) -> dict:
+    """|p - p_d| (m) at every stored point, (N, P): what the envelope needs, not whole trajectories."""
+    error = saved.position[..., :3] - saved.reference[..., :3]
+    return {"error": jnp.sqrt(jnp.sum(error**2, axis=-1)).astype(jnp.float32)}
+
+
+def build_job(study: Study, trials: Trials | None = None) -> Job:
+    trials = trials or draw_trials(study)
+    gains = [load_preset(c, study.column) for c in study.controllers]
+    gains = jax.tree_util.tree_map(lambda *x: np.stack([np.asarray(v) for v in x]), *gains)
+    reference = jax.tree_util.tree_map(np.asarray, load_scenario(study.scenario).scenario.reference)
+    nominal = jax.tree_util.tree_map(lambda x: np.asarray(x, float), PAPER_VEHICLE)
+    with_effects = study.effect_options.active
+    as_float = lambda x: jnp.asarray(x, dtype=float)
+
+    def make_inputs(indices):
+        c, lvl, t = rollout_labels(study, indices)
+        n = len(indices)
+        pick = lambda tree: jax.tree_util.tree_map(lambda x: as_float(x[lvl, t]), tree)
+        scenario = Scenario(
+            reference=jax.tree_util.tree_map(lambda x: as_float(np.broadcast_to(x, (n,) + x.shape)), reference),
+            disturbance=pick(trials.disturbance),
+            initial_position=as_float(trials.initial_position[lvl, t]),
+            initial_velocity=as_float(trials.initial_velocity[lvl, t]),
+        )
+        models = jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), nominal)
+        inputs = (jax.tree_util.tree_map(lambda x: as_float(x[c]), gains), scenario, jnp.asarray(trials.seeds[t]), pick(trials.vehicles), models)
+        if with_effects:
+            effects = pick(trials.effects)._replace(delay=jnp.asarray(trials.effects.delay[lvl, t], jnp.int32))
+            inputs = inputs + (effects,)
+        return inputs
+
+    return Job(study.n_rollouts, make_inputs, study.timing, study.options, METRICS, study.identity,
+               trajectory=tracking_error if study.save_every else None)
+
+
+def run(study: Study, out_dir, *, resume: bool = False, progress: bool = True, resume_hint: str = "") -> tuple[dict, Analysis | None]:
+    """Run (or resume) a parsed study into ``out_dir`` and write its results; returns ({name: path}, analysis)."""
+    out = Path(out_dir)
+    trials = draw_trials(study)
+    job = build_job(study, trials)
+    results = run_job(job, out, memory_budget_mb=study.memory_budget_mb, resume=resume, progress=progress, resume_hint=resume_hint)
+    if results is None:  # a non-zero process of a multi-process run
+        return {}, None
+    return write_results(study, results, out, trials)
+
+
+def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = True,
+              max_rollouts: int | None = None) -> tuple[dict, Analysis | None]:
+    """Parse, run (or resume) and write a study config; returns ({name: path}, analysis)."""
+    study = load_study(config_path, max_rollouts)
+    out = Path(out_dir) if out_dir else study.output_dir
+    per_rollout = len(METRICS) + 4 + (study.n_steps // study.save_every if study.save_every else 0)
+    print(f"montecarlo: {len(study.controllers)} controllers x {len(study.levels)} levels x {study.trials:,} trials = "
+          f"{study.n_rollouts:,} rollouts of {study.n_steps:,} steps; about {study.n_rollouts * per_rollout * 8 / 1e6:.3g} MB "
+          "of results on the host")
+    return run(study, out, resume=resume, progress=progress, resume_hint=f"quadjax montecarlo {config_path} --out {out} --resume")
