@@ -434,9 +434,10 @@ def run_sweep(config_path, out_dir=None, resume: bool = False, progress: bool = 
     sweep = load_sweep(config_path, max_rollouts)
     out = Path(out_dir) if out_dir else sweep.output_dir
     host_mb = (sweep.n_rollouts * (len(sweep.keep) + 4) + sweep.points.size * (1 + len(GAIN_COLUMNS) * len(sweep.controllers))) * 8 / 1e6
-    print(f"sweep: {len(sweep.controllers)} controllers x {len(sweep.scenarios)} scenarios x {len(sweep.points)} points x "
-          f"{len(sweep.seeds)} seeds = {sweep.n_rollouts:,} rollouts of {sweep.options.n_steps:,} steps; "
-          f"about {host_mb:.3g} MB of results on the host")
+    if jax.process_index() == 0:  # one line per job, not per process
+        print(f"sweep: {len(sweep.controllers)} controllers x {len(sweep.scenarios)} scenarios x {len(sweep.points)} points x "
+              f"{len(sweep.seeds)} seeds = {sweep.n_rollouts:,} rollouts of {sweep.options.n_steps:,} steps; "
+              f"about {host_mb:.3g} MB of results on the host")
     job = build_job(sweep)
     hint = f"quadjax sweep {config_path} --out {out} --resume"
     results = run_job(job, out, memory_budget_mb=sweep.memory_budget_mb, resume=resume, progress=progress, resume_hint=hint)

@@ -183,7 +183,8 @@ def read_names(table: dict, key: str, where: str, allowed, default=None, *, sing
         raise ConfigError(f"{name} must be a name or a non-empty list of {what} from {', '.join(allowed)}; got {show(value)}")
     for v in names:
         if v not in allowed:
-            raise ConfigError(f"{name}: unknown {what[:-1] if what.endswith('s') else what} {show(v)}; allowed: {', '.join(allowed)}")
+            one = {"axes": "axis"}.get(what, what[:-1] if what.endswith("s") else what)
+            raise ConfigError(f"{name}: unknown {one} {show(v)}; allowed: {', '.join(allowed)}")
     twice = sorted({v for v in names if names.count(v) > 1})
     if twice:
         raise ConfigError(f"{name} lists {show(twice[0])} twice; got {show(value)}")

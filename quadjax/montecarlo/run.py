@@ -80,7 +80,8 @@ def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = 
     study = load_study(config_path, max_rollouts)
     out = Path(out_dir) if out_dir else study.output_dir
     per_rollout = len(METRICS) + 4 + (study.n_steps // study.save_every if study.save_every else 0)
-    print(f"montecarlo: {len(study.controllers)} controllers x {len(study.levels)} levels x {study.trials:,} trials = "
-          f"{study.n_rollouts:,} rollouts of {study.n_steps:,} steps; about {study.n_rollouts * per_rollout * 8 / 1e6:.3g} MB "
-          "of results on the host")
+    if jax.process_index() == 0:  # one line per job, not per process
+        print(f"montecarlo: {len(study.controllers)} controllers x {len(study.levels)} levels x {study.trials:,} trials = "
+              f"{study.n_rollouts:,} rollouts of {study.n_steps:,} steps; about {study.n_rollouts * per_rollout * 8 / 1e6:.3g} MB "
+              "of results on the host")
     return run(study, out, resume=resume, progress=progress, resume_hint=f"quadjax montecarlo {config_path} --out {out} --resume")
