@@ -40,7 +40,8 @@ def main() -> None:
     args = parser.parse_args()
 
     table = load_toml(REPO / "configs" / "studies" / "hover_d6_distribution.toml")
-    table.update(controllers=[args.controller], trials=args.trials, integration={"horizon": args.horizon})
+    table.update(controller={"preset": [args.controller]}, integration={"horizon": args.horizon})
+    table["sampling"] = {**table.get("sampling", {}), "trials": args.trials}
     if args.horizon < 40.0:
         h = args.horizon
         table["metrics"] = {"mse_window": [h / 2, h], "max_error_window": [h / 2, h], "step_window": [0.0, h], "steady_state_window": [h / 2, h]}
@@ -49,7 +50,7 @@ def main() -> None:
             table.pop(key, None)
         table["uncertainty"] = {k: v for k, v in table["uncertainty"].items() if k not in ("thrust_coefficient", "drag_coefficient")}
     if args.no_envelope:
-        table["output"] = {"envelope_points": 0}
+        table["plots"] = {**table.get("plots", {}), "envelope_points": 0}
     if args.budget_mb:
         table["memory"] = {"budget_mb": args.budget_mb}
     study = mc.parse_study(table)

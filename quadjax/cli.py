@@ -27,6 +27,11 @@ def _runner(module: str):
     return run
 
 
+def _add_max_rollouts(parser) -> None:
+    parser.add_argument("--max-rollouts", type=int, metavar="N",
+                        help="refuse a job of more than N rollouts (default: the config's memory.max_rollouts, 10,000,000)")
+
+
 def _add_distributed_flags(parser) -> None:
     group = parser.add_argument_group("multi-process (JAX distributed runtime; defaults from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES, JAX_PROCESS_ID)")
     group.add_argument("--coordinator", help="coordinator address host:port of process 0")
@@ -52,6 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     swp.add_argument("--out", help="output folder (default: out/sweeps/<config name>)")
     swp.add_argument("--resume", action="store_true", help="continue a killed sweep in --out, skipping finished chunks")
     swp.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_max_rollouts(swp)
     _add_distributed_flags(swp)
     swp.set_defaults(run=_runner("quadjax.sweep"))
     mcs = sub.add_parser("montecarlo", help="run a Monte Carlo robustness study from a TOML config (chunked, sharded, resumable)")
@@ -59,6 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
     mcs.add_argument("--out", help="output folder (default: out/montecarlo/<config name>)")
     mcs.add_argument("--resume", action="store_true", help="continue a killed study in --out, skipping finished chunks")
     mcs.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_max_rollouts(mcs)
     _add_distributed_flags(mcs)
     mcs.set_defaults(run=_runner("quadjax.montecarlo"))
     tun = sub.add_parser("tune", help="tune gains with optax from a TOML config (checkpointed, resumable)")

@@ -357,14 +357,18 @@ def write_outputs(cfg: TuningConfig, out: Path, state: State, tuned: Gains) -> d
     return {"gains": gains_path, "history": history_path, "checkpoint": out / CHECKPOINT}
 
 
-def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None = None, log: Callable = print) -> Result:
+def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None = None, log: Callable = print,
+               max_rollouts: int | None = None) -> Result:
     """``quadjax tune PATH``: parse and validate the config (raising ConfigError before any compile), then run."""
     from tuning.config import load_tuning
 
-    cfg = load_tuning(path)
+    cfg = load_tuning(path, max_rollouts)
 
     def flushed(*args):
         log(*args)
         sys.stdout.flush()  # progress of a long job shows up at once in a log file too
+
+    flushed(f"tune: at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
+            f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps)")
 
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)
