@@ -16,11 +16,16 @@ setup: $(BIN)/.installed
 reproduce: $(BIN)/.installed
 	$(BIN)/quadjax reproduce --out out/reproduce
 
+# Two pytest-xdist workers (XLA compiles on one core, so two compile at once on a 2-core machine),
+# each taking whole modules (tests/conftest.py), and the 15 slowest tests printed at the end.
+TEST_WORKERS ?= 2
+PYTEST_PARALLEL := -n $(TEST_WORKERS) --dist loadgroup --no-loadscope-reorder --durations=15
+
 test: $(BIN)/.installed
-	$(BIN)/pytest
+	$(BIN)/pytest $(PYTEST_PARALLEL)
 
 test-all: $(BIN)/.installed
-	$(BIN)/pytest -m ""
+	$(BIN)/pytest $(PYTEST_PARALLEL) -m ""
 
 benchmark: $(BIN)/.installed
 	$(BIN)/python benchmarks/bench_rollout.py

@@ -7,6 +7,22 @@ Compilation dominates the cost of these tests (a rollout compiles in a few secon
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
+
+# One persistent XLA compilation cache per test run, in a fresh temporary folder that the run
+# deletes at its end: a program compiled once (by this process, an xdist worker, or a CLI
+# subprocess, which inherit the environment) is loaded by the others instead of compiled again,
+# and no run can pass because of what an earlier one left behind. The controlling process makes
+# the folder; xdist workers find it in the environment. Set before jax is imported, since jax
+# reads JAX_COMPILATION_CACHE_DIR when it loads.
+_CACHE_OWNER = "QUADJAX_TEST_JAX_CACHE" not in os.environ
+if _CACHE_OWNER:
+    os.environ["QUADJAX_TEST_JAX_CACHE"] = tempfile.mkdtemp(prefix="quadjax-test-jax-cache-")
+os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["QUADJAX_TEST_JAX_CACHE"]
+os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"  # the rollouts and gradients, not every eager op
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +30,38 @@ import pytest
 
 import quadjax as q
 from quadjax.config import load_preset, load_scenario
+
+jax.config.update("jax_compilation_cache_dir", os.environ["QUADJAX_TEST_JAX_CACHE"])  # in case jax was imported first
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+
+
+def pytest_unconfigure(config):
+    if _CACHE_OWNER:
+        shutil.rmtree(os.environ.pop("QUADJAX_TEST_JAX_CACHE"), ignore_errors=True)
+
+
+# Scheduling under pytest-xdist (``make test`` runs ``-n 2 --dist loadgroup``): each module is one
+# work unit, so its module-scoped fixtures (a reference sweep, a compiled problem) are built once,
+# except the modules in SPLIT, whose tests share nothing costly and run wherever a worker is free.
+# Units are handed out in collection order, so the modules that take longest (measured with
+# ``--durations``) come first and the many quick ones fill in at the end.
+HEAVY_FIRST = (
+    "test_tuning.py", "test_tuning_nan.py", "test_tuning_job.py", "test_tuning_cli.py", "test_simulate.py",
+    "test_gradients.py", "test_numpy_reference.py", "test_distributed.py", "test_regression.py", "test_control.py",
+    "test_engine.py", "test_effects.py", "test_montecarlo.py", "test_integrate.py", "test_sweep.py", "test_plots.py",
+)
+SPLIT = ("test_notebooks.py", "test_cli_errors.py")
+# `quadjax tune` in test_tuning_cli builds the same tiny problem as test_tuning_job (identical
+# programs): run on the same worker after it, the CLI loads them from the compilation cache.
+GROUP = {"test_tuning_cli.py": "test_tuning_job"}
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(("test_notebooks.py", *HEAVY_FIRST))}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a module keeps its order
+    for item in items:
+        if item.path.name not in SPLIT:
+            item.add_marker(pytest.mark.xdist_group(GROUP.get(item.path.name, item.path.stem)))
 
 PRESETS = ("AIBC", "IAIBC", "IAIIBC", "IAIBSMC")
 """The four controllers of Table II, in the paper's order."""
