@@ -53,14 +53,15 @@ def test_mse_equals_simulate():
     assert float(np.max(per["peak_command_speed"])) > 2711.0 and float(np.max(per["saturated_fraction"])) > 0
 
 
-def _gradients_against_central_differences(modes) -> dict:
-    """The gradient of the tiny job's loss in each (mode, segment) of ``modes``, each checked
-    against central finite differences of the same loss; returns them by (mode, segment)."""
+def test_gradient_matches_central_differences(x64):
+    """Forward mode and reverse mode through checkpointed segments agree with central finite
+    differences of the same loss (float64, 0.3 s of hover_d6 with noise, three gains: a tied
+    log gain, a linear one and an attitude gain; rotor limits as a penalty, tilt penalty on)."""
     cfg = parse_tuning(tiny_table(), "fd")
     u0 = cfg.spec.initial() + jnp.asarray([0.2, 0.3, -0.1])  # away from the bounds, epsilon > 0
     seeds = jnp.asarray([0, 1], dtype=jnp.uint32)
     grads = {}
-    for mode, segment in modes:
+    for mode, segment in (("forward", 0), ("reverse", 50)):
         problem = Problem(dataclasses.replace(cfg, gradient=mode, segment=segment))
         (value, _), grad = problem.value_and_grad(u0, seeds)
         grads[(mode, segment)] = np.asarray(grad)
@@ -71,25 +72,6 @@ def _gradients_against_central_differences(modes) -> dict:
     assert np.all(np.abs(fd) > 0), fd
     for key, grad in grads.items():
         np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)), err_msg=str(key))
-    return grads
-
-
-def test_reverse_gradient_matches_central_differences(x64):
-    """The default run's smaller version of the slow test below: reverse mode through checkpointed
-    segments (the mode with custom derivative code: NaN-safe cotangents, jax.checkpoint) against
-    central finite differences, without compiling the forward-mode program (about 3/4 of the cost)."""
-    _gradients_against_central_differences((("reverse", 50),))
-
-
-@pytest.mark.slow
-def test_gradient_matches_central_differences(x64):
-    """Forward mode and reverse mode through checkpointed segments agree with central finite
-    differences of the same loss (float64, 0.3 s of hover_d6 with noise, three gains: a tied
-    log gain, a linear one and an attitude gain; rotor limits as a penalty, tilt penalty on).
-
-    Slow (its forward-mode program takes most of a minute to compile); the default run keeps
-    test_reverse_gradient_matches_central_differences, the reverse-mode half of it."""
-    grads = _gradients_against_central_differences((("forward", 0), ("reverse", 50)))
     np.testing.assert_allclose(grads[("reverse", 50)], grads[("forward", 0)], rtol=1e-9)
 
 
