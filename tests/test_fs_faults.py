@@ -28,10 +28,11 @@ from test_sweep import edit, read_csv, vary, write_toml
 from tuning_helpers import tiny_table
 
 ENGINE_CONFIG = """\
-controllers = ["IAIBSMC"]
-scenarios = ["hover_d6"]
+scenario = ["hover_d6"]
 seeds = 5
 keep = ["mse_x", "max_error_x", "peak_tilt"]
+[controller]
+preset = ["IAIBSMC"]
 [integration]
 horizon = 0.3
 [metrics]
@@ -45,10 +46,9 @@ values = [1.0, 4.0]
 budget_mb = 0.25
 """
 SIMULATE_CONFIG = """\
+scenario = "hover_d6"
 [controller]
 preset = "IAIBSMC"
-[scenario]
-name = "hover_d6"
 [integration]
 horizon = 0.2
 save_every = 10
@@ -289,7 +289,7 @@ def synthetic(sweep, diverged: np.ndarray, rng) -> dict:
 
 def grid_sweep(controllers=("IAIBSMC",)):
     # 12 points (more than best.csv's 10 rows), 2 seeds, one scenario.
-    return parse_sweep(edit(controllers=list(controllers), keep=["mse_x"],
+    return parse_sweep(edit(controller={"preset": list(controllers)}, keep=["mse_x"],
                             vary=vary({"gain": "k", "values": [0.5, 1.0, 2.0, 4.0]}, {"gain": "delta", "values": [0.02, 0.05, 0.1]})))
 
 
@@ -337,7 +337,7 @@ def test_cli_prints_the_note(tmp_path, capsys, monkeypatch, rng):
 
     sweep = grid_sweep()
     results = synthetic(sweep, np.ones(sweep.n_rollouts, bool), rng)
-    monkeypatch.setattr(sweep_module, "load_sweep", lambda path: sweep)
+    monkeypatch.setattr(sweep_module, "load_sweep", lambda path, max_rollouts=None: sweep)
     monkeypatch.setattr(sweep_module, "run_job", lambda *args, **kwargs: results)
     (tmp_path / "out").mkdir()
     assert cli.main(["sweep", "any.toml", "--out", str(tmp_path / "out"), "--quiet"]) == 0
