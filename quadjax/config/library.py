@@ -170,6 +170,21 @@ def parse_reference(table: dict, where: str) -> Reference:
     return Reference(*(jnp.asarray(read_vector(table, f, where, 4, (0.0,) * 4), dtype=float) for f in fields))
 
 
+def read_part_kind(part, where: str, used: set) -> tuple[str, str]:
+    """(kind, axis) of one disturbance part table, its keys checked; ``used`` collects the
+    (kind, axis) pairs seen so far, and a second part of the same kind on the same axis is refused.
+    Shared by scenario files (fixed fields) and studies (fields drawn per trial)."""
+    if not isinstance(part, dict):
+        raise ConfigError(f"{where} must be a table")
+    kind = read_choice(part, "kind", where, tuple(PART_KINDS))
+    check_keys(part, ("kind", "axis", *PART_KINDS[kind]), where, required=("axis",))
+    axis = read_choice(part, "axis", where, AXES)
+    if (kind, axis) in used:
+        raise ConfigError(f"{where}: a second {kind!r} part on axis {axis!r}; at most one of each kind per axis")
+    used.add((kind, axis))
+    return kind, axis
+
+
 def parse_disturbance(table: dict, where: str) -> Disturbance:
     check_keys(table, ("constant", "noise_hold", "parts"), where)
     values = {name: [0.0] * 6 for name in Disturbance._fields if name not in ("constant", "noise_hold")}
@@ -181,14 +196,7 @@ def parse_disturbance(table: dict, where: str) -> Disturbance:
     used = set()
     for n, part in enumerate(parts):
         pwhere = f"{where}.parts[{n}]"
-        if not isinstance(part, dict):
-            raise ConfigError(f"{pwhere} must be a table")
-        kind = read_choice(part, "kind", pwhere, tuple(PART_KINDS))
-        check_keys(part, ("kind", "axis", *PART_KINDS[kind]), pwhere, required=("axis",))
-        axis = read_choice(part, "axis", pwhere, AXES)
-        if (kind, axis) in used:
-            raise ConfigError(f"{pwhere}: a second {kind!r} part on axis {axis!r}; at most one of each kind per axis")
-        used.add((kind, axis))
+        kind, axis = read_part_kind(part, pwhere, used)
         i = AXES.index(axis)
         if kind == "pulse":
             values["pulse_amplitude"][i] = read_number(part, "amplitude", pwhere)

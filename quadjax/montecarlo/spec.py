@@ -20,6 +20,7 @@ from quadjax.config import (
     parse_limits, parse_memory, parse_metrics, parse_options, parse_output, parse_scenarios, read_bool, read_choice,
     read_int, read_names, read_number, read_vector, show,
 )
+from quadjax.config.library import read_part_kind
 from quadjax.disturbances import AXES
 from quadjax.effects import EffectOptions
 from quadjax.metrics import METRIC_NAMES
@@ -176,14 +177,7 @@ def _parse_parts(entries) -> tuple:
     parts, seen = [], set()
     for n, entry in enumerate(entries):
         where = f"disturbance[{n}]"
-        if not isinstance(entry, dict):
-            raise ConfigError(f"{where} must be a table")
-        kind = read_choice(entry, "kind", where, tuple(PART_KINDS))
-        check_keys(entry, ("kind", "axis", *PART_KINDS[kind]), where, required=("axis",))
-        axis = read_choice(entry, "axis", where, AXES)
-        if (kind, axis) in seen:
-            raise ConfigError(f"{where}: a second {kind!r} part on axis {axis!r}; at most one of each kind per axis")
-        seen.add((kind, axis))
+        kind, axis = read_part_kind(entry, where, seen)
         limits = {"start": (0.0, False), "time": (0.0, False), "width": (0.0, True), "frequency": (0.0, False), "std": (0.0, False)}
         fields = []
         for key in PART_KINDS[kind]:
