@@ -23,6 +23,7 @@ import json
 import io
 import math
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -77,6 +78,29 @@ class Job:
     def digest(self) -> str:
         text = json.dumps(self.identity, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def size_line(n_rollouts: int, values_per_rollout: int, table_cells_per_rollout: int, out) -> str:
+    """What a job will need, said before anything is built: host memory for its results, and disk.
+
+    values_per_rollout: numbers kept per rollout (metrics, flags, saved signals), 8 bytes each on the
+    host and at most that in the chunks; table_cells_per_rollout: cells of the CSV tables per
+    rollout, about 12 bytes each. When the estimate exceeds the free space where ``out`` would be
+    written, the line says so (the job still starts: finished chunks survive a full disk).
+    """
+    host = n_rollouts * values_per_rollout * 8
+    disk = host + n_rollouts * table_cells_per_rollout * 12
+    line = f"about {host / 1e6:.3g} MB of results on the host and {disk / 1e6:.3g} MB on disk"
+    existing = Path(out).absolute()
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    try:
+        free = shutil.disk_usage(existing).free
+    except OSError:
+        return line
+    if disk > free:
+        line += f" (warning: only {free / 1e6:.3g} MB free at {existing})"
+    return line
 
 
 def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, save_every: int = 0, n_steps: int = 0) -> int:

@@ -82,7 +82,7 @@ def no_job(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("a job started for a config that should have been refused")
 
-    monkeypatch.setattr(quadjax.sweep, "run_job", forbidden)
+    monkeypatch.setattr(sys.modules["quadjax.sweep.run"], "run_job", forbidden)
     monkeypatch.setattr(sys.modules["quadjax.montecarlo.run"], "run_job", forbidden)  # the module, not the function run
     monkeypatch.setattr(quadjax.simulate, "simulate_batch", forbidden)
     monkeypatch.setattr(tuning.job, "Problem", forbidden)

@@ -27,7 +27,7 @@ import quadjax.engine as engine
 import quadjax.simulate
 from quadjax import cli
 from quadjax.config import ConfigError
-from quadjax.engine import Interrupted, chunk_size_for, run_job
+from quadjax.engine import Interrupted, chunk_size_for, run_job, size_line
 from quadjax.sweep import build_job, load_sweep, run_sweep
 from conftest import CompileCounter
 
@@ -382,3 +382,11 @@ def test_kill_9_then_resume_gives_identical_table(tmp_path):
     for name in ("rollouts.csv", "aggregate.csv", "best.csv"):
         assert (out / name).read_bytes() == (tmp_path / "whole" / name).read_bytes(), name
     assert (out / "rollouts.csv").read_text().count("\n") == 1 + 40
+
+
+def test_size_line_states_host_memory_and_disk_and_warns_beyond_free_space(tmp_path):
+    line = size_line(1000, 10, 20, tmp_path / "not" / "yet")
+    assert line == "about 0.08 MB of results on the host and 0.32 MB on disk"  # 1000 x 10 x 8 B; + 1000 x 20 x 12 B
+    huge = size_line(10**12, 10, 20, tmp_path / "not" / "yet")  # 320 TB: more than any disk here
+    assert huge.startswith("about 8e+07 MB of results on the host and 3.2e+08 MB on disk (warning: only ")
+    assert huge.endswith(f"MB free at {tmp_path})")

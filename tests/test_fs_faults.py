@@ -333,7 +333,7 @@ def test_a_controller_whose_every_point_diverged_has_no_best(tmp_path, rng):
 
 
 def test_cli_prints_the_note(tmp_path, capsys, monkeypatch, rng):
-    import quadjax.sweep as sweep_module
+    import quadjax.sweep.run as sweep_module
 
     sweep = grid_sweep()
     results = synthetic(sweep, np.ones(sweep.n_rollouts, bool), rng)

@@ -193,6 +193,30 @@ def test_grid_is_the_cartesian_product_last_gain_fastest():
     assert sweep.n_rollouts == 1 * 1 * 18 * 2
 
 
+def test_grid_points_are_computed_per_index_not_materialised():
+    """A grid of 10^12 points (within a raised max_rollouts) is read without building it; any rows
+    asked for equal the Cartesian product's, and a rollout's gain vector is the preset with them."""
+    from quadjax.sweep import gain_rows, preset_table
+
+    table = edit(seeds=[0], vary=vary(
+        {"gain": "epsilon", "linspace": [0.0, 6.0, 1_000_000]},
+        {"gain": "k", "linspace": [0.0, 6.0, 1_000_000]},
+    ))
+    sweep = parse_sweep(table, max_rollouts=10**13)
+    assert sweep.n_points == 10**12 and sweep.samples is None and "points" not in vars(sweep)
+    rows = np.array([0, 1, 999_999, 10**6, 10**12 - 1])
+    step = 6.0 / 999_999
+    expected = np.array([[0.0, 0.0], [0.0, step], [0.0, 6.0], [step, 0.0], [6.0, 6.0]])
+    np.testing.assert_allclose(sweep.points_at(rows), expected, rtol=1e-9, atol=1e-12)
+    gains = gain_rows(sweep, preset_table(sweep), np.zeros(len(rows), int), rows)
+    epsilon = GAIN_COLUMNS.index("epsilon_x")
+    k = GAIN_COLUMNS.index("k_x")
+    np.testing.assert_allclose(gains[:, epsilon : epsilon + 6], np.repeat(expected[:, :1], 6, axis=1), atol=1e-12)
+    np.testing.assert_allclose(gains[:, k : k + 6], np.repeat(expected[:, 1:], 6, axis=1), atol=1e-12)
+    others = [i for i in range(len(GAIN_COLUMNS)) if not (epsilon <= i < epsilon + 6 or k <= i < k + 6)]
+    np.testing.assert_array_equal(gains[:, others], np.repeat(preset_table(sweep)[:1, others], len(rows), axis=0))
+
+
 def unit_coordinates(points: np.ndarray, varied) -> np.ndarray:
     """Map sampled points back to [0, 1] per dimension (in log space for log = true)."""
     low = np.array([v.low for v in varied])

@@ -11,7 +11,7 @@ import numpy as np
 
 from quadjax.closed_loop import Scenario
 from quadjax.config import load_preset, load_scenario
-from quadjax.engine import Job, run_job
+from quadjax.engine import Job, run_job, size_line
 from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
 from quadjax.tree import stack_numpy
 from quadjax.params import PAPER_VEHICLE
@@ -87,8 +87,7 @@ def run_study(config_path, out_dir=None, resume: bool = False, progress: bool = 
     per_rollout = len(METRICS) + 4 + (study.n_steps // study.save_every if study.save_every else 0)
     if jax.process_index() == 0:  # one line per job, not per process
         print(f"montecarlo: {len(study.controllers)} controllers x {len(study.levels)} levels x {study.trials:,} trials = "
-              f"{study.n_rollouts:,} rollouts of {study.n_steps:,} steps; about {study.n_rollouts * per_rollout * 8 / 1e6:.3g} MB "
-              "of results on the host")
+              f"{study.n_rollouts:,} rollouts of {study.n_steps:,} steps; {size_line(study.n_rollouts, per_rollout, len(METRICS) + 20, out)}")
     return run(study, out, resume=resume, progress=progress, resume_hint=f"quadjax montecarlo {config_path} --out {out} --resume")
 
 

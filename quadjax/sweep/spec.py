@@ -1,0 +1,250 @@
+"""The sweep config: its reader (``parse_sweep``, ``load_sweep``) and what it describes (``Sweep``, ``Varied``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+from pathlib import Path
+from typing import Callable
+
+import jax
+import numpy as np
+
+from quadjax import __version__
+from quadjax.config import (
+    MAX_SEED, ConfigError, apply_limits, check_keys, check_number, check_scenario_holds, check_size, check_top, gains_to_table,
+    is_finite, load_preset, load_toml, parse_controller, parse_integration, parse_limits, parse_memory,
+    parse_metrics, parse_options, parse_output, parse_scenarios, parse_seeds, read_bool, read_choice, read_int, read_names,
+    show, vehicle_with_limits,
+)
+from quadjax.control import GAIN_NAMES
+from quadjax.disturbances import AXES
+from quadjax.effects import EffectOptions
+from quadjax.metrics import METRIC_NAMES
+from quadjax.params import PAPER_VEHICLE
+from quadjax.simulate import SimulationOptions, make_timing
+from quadjax.sweep.points import sample_points
+
+METHODS = ("grid", "random", "lhs", "sobol")
+STATISTICS = ("mean", "median", "p95", "worst")
+SWEEP_KEYS = ("controller", "scenario", "seeds", "keep", "vary", "sampling", "integration",
+              "options", "limits", "metrics", "memory", "objective", "plots", "output")
+DEFAULT_KEEP = ("mse_x", "mse_y", "mse_z", "max_error_x", "overshoot", "peak_tilt", "peak_rotor_speed")
+VARY_KEYS = ("gain", "axes", "values", "linspace", "logspace", "range", "log")
+
+
+@dataclasses.dataclass(frozen=True)
+class Varied:
+    """One varied gain: which gain, on which axes (tied: one value for all of them), which values."""
+
+    gain: str
+    axes: tuple  # axis indices; () for delta
+    values: tuple | None  # grid values, or None when sampled
+    low: float = 0.0
+    high: float = 0.0
+    log: bool = False
+
+    @property
+    def label(self) -> str:
+        if self.gain == "delta":
+            return "delta"
+        return f"{self.gain}[{','.join(AXES[a] for a in self.axes)}]" if len(self.axes) < 6 else self.gain
+
+
+@dataclasses.dataclass(frozen=True)
+class Sweep:
+    controllers: tuple
+    column: str
+    scenarios: tuple
+    seeds: tuple
+    keep: tuple
+    varied: tuple
+    samples: np.ndarray | None  # (budget, len(varied)) sampled points; None for a grid (computed per index)
+    method: str
+    timing: object
+    options: SimulationOptions
+    memory_budget_mb: float
+    objective: tuple  # (metric, statistic)
+    heatmap: tuple  # two labels of varied gains, or ()
+    identity: dict
+    output_dir: Path = Path("out/sweeps")  # output.dir; the command's --out overrides it
+    vehicle: object = PAPER_VEHICLE  # the simulated vehicle, with its rotor limits (the model is Table I)
+
+    @property
+    def n_points(self) -> int:
+        return math.prod(len(v.values) for v in self.varied) if self.samples is None else len(self.samples)
+
+    @property
+    def n_rollouts(self) -> int:
+        return len(self.controllers) * len(self.scenarios) * self.n_points * len(self.seeds)
+
+    def points_at(self, p: np.ndarray) -> np.ndarray:
+        """Values of the varied gains at the gain points ``p``, (len(p), len(varied)).
+
+        A grid point is computed from its index (the last varied gain fastest, as
+        ``itertools.product``), so no more of a grid exists than the rows asked for.
+        """
+        p = np.asarray(p, dtype=np.int64)
+        if self.samples is not None:
+            return self.samples[p]
+        digits = np.unravel_index(p, tuple(len(v.values) for v in self.varied))
+        return np.stack([np.asarray(v.values, dtype=float)[i] for v, i in zip(self.varied, digits)], axis=-1).reshape(len(p), -1)
+
+    @functools.cached_property
+    def points(self) -> np.ndarray:
+        """Every gain point, (P, len(varied)): for the tables and plots, which have a row per point."""
+        return self.points_at(np.arange(self.n_points))
+
+
+def _grid_values(entry: dict, where: str, room: "Callable[[str, int], None]") -> tuple:
+    given = [k for k in ("values", "linspace", "logspace") if k in entry]
+    if len(given) != 1:
+        raise ConfigError(f"{where} needs exactly one of values, linspace = [min, max, n], logspace = [min, max, n] (or range with sampling)")
+    key = given[0]
+    spec = entry[key]
+    if key == "values":
+        if not isinstance(spec, list) or not spec:
+            raise ConfigError(f"{where}.values must be a non-empty list of numbers; got {show(spec)}")
+        values = tuple(check_number(v, f"{where}.values[{n}]") for n, v in enumerate(spec))
+        if len(set(values)) != len(values):
+            raise ConfigError(f"{where}.values holds a value twice; got {show(spec)}")
+        room(f"{where}.values", len(values))
+        return values
+    if not (isinstance(spec, list) and len(spec) == 3):
+        raise ConfigError(f"{where}.{key} must be [min, max, n]; got {show(spec)}")
+    low = check_number(spec[0], f"{where}.{key}[0] (min)")
+    high = check_number(spec[1], f"{where}.{key}[1] (max)")
+    n = spec[2]
+    if not is_finite(n) or not float(n).is_integer() or n < 1:
+        raise ConfigError(f"{where}.{key}: n must be an integer >= 1 (an empty grid is not allowed); got {show(n)}")
+    room(f"{where}.{key}", int(n))  # refuses a grid too large for memory.max_rollouts before its values exist
+    if low > high:
+        raise ConfigError(f"{where}.{key}: min ({low}) must be <= max ({high})")
+    if key == "logspace":
+        if low <= 0:
+            raise ConfigError(f"{where}.logspace: min must be > 0; got {low}")
+        return tuple(float(v) for v in np.geomspace(low, high, int(n)))
+    return tuple(float(v) for v in np.linspace(low, high, int(n)))
+
+
+def _parse_varied(entry, where: str, method: str, room) -> Varied:
+    if not isinstance(entry, dict):
+        raise ConfigError(f"{where} must be a table ([[vary]])")
+    check_keys(entry, VARY_KEYS, where, required=("gain",))
+    gain = read_choice(entry, "gain", where, GAIN_NAMES)
+    if gain == "delta":
+        if "axes" in entry:
+            raise ConfigError(f"{where}.axes: delta is one scalar for all axes; remove axes")
+        axes = ()
+    else:
+        axes = tuple(AXES.index(a) for a in read_names(entry, "axes", where, AXES, AXES, what="axes"))
+    if method == "grid":
+        for key in ("range", "log"):
+            if key in entry:
+                raise ConfigError(f"{where}.{key} is for sampling.method = random, lhs or sobol; with grid use values, linspace or logspace")
+        values = _grid_values(entry, where, room)
+        if any(v < 0 for v in values) or (gain in ("c_i", "delta") and any(v <= 0 for v in values)):
+            raise ConfigError(f"{where}: gain values must be >= 0 ({gain} > 0); got {list(values)}")
+        return Varied(gain, axes, values)
+    for key in ("values", "linspace", "logspace"):
+        if key in entry:
+            raise ConfigError(f"{where}.{key} is for sampling.method = grid; with {method} use range = [min, max] (and log)")
+    if "range" not in entry:
+        raise ConfigError(f"{where}.range = [min, max] is required with sampling.method = {method!r}")
+    spec = entry["range"]
+    if not (isinstance(spec, list) and len(spec) == 2):
+        raise ConfigError(f"{where}.range must be [min, max]; got {show(spec)}")
+    low, high = check_number(spec[0], f"{where}.range[0] (min)"), check_number(spec[1], f"{where}.range[1] (max)")
+    if low > high:
+        raise ConfigError(f"{where}.range: min ({low}) must be <= max ({high})")
+    log = read_bool(entry, "log", where, False)
+    if low < 0 or (gain in ("c_i", "delta") and low <= 0) or (log and low <= 0):
+        raise ConfigError(f"{where}.range: min must be >= 0 (> 0 for {gain if gain in ('c_i', 'delta') else 'log sampling'}); got {low}")
+    return Varied(gain, axes, None, low, high, log)
+
+
+def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep") -> Sweep:
+    """Validate a sweep config and size it (refused beyond memory.max_rollouts) before any point is built."""
+    check_top(table, SWEEP_KEYS, "sweep", required=("controller", "scenario", "vary"))
+    memory = parse_memory(table, "sweep", max_rollouts)
+    controllers = parse_controller(table, "sweep")
+    specs = parse_scenarios(table, "sweep")
+    scenarios = tuple(spec.name for spec in specs)
+    seeds = parse_seeds(table, "sweep", memory.max_rollouts)
+    metric_names = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
+    keep = read_names(table, "keep", "", metric_names, DEFAULT_KEEP, what="metrics")
+    sampling = check_keys(table.get("sampling", {}), ("method", "budget", "seed"), "sampling",
+                          moved={"trials": "sampling.trials applies to studies; a sweep samples sampling.budget points"})
+    method = read_choice(sampling, "method", "sampling", METHODS, "grid")
+    budget = 0
+    if method != "grid":
+        if "budget" not in sampling:
+            raise ConfigError(f"sampling.budget (an integer >= 1) is required with sampling.method = {method!r}")
+        budget = read_int(sampling, "budget", "sampling", 0, minimum=1, maximum=memory.max_rollouts, what="(memory.max_rollouts)")
+    elif "budget" in sampling:
+        raise ConfigError("sampling.budget is for method = random, lhs or sobol; a grid's size comes from its values")
+    sample_seed = read_int(sampling, "seed", "sampling", 0, maximum=MAX_SEED, what="(seeds are uint32)")
+    vary = table["vary"]
+    if not isinstance(vary, list) or not vary:
+        raise ConfigError("vary must be a non-empty array of tables ([[vary]] with gain = ...)")
+    if len(vary) > 64:
+        raise ConfigError(f"vary: at most 64 varied gains; got {len(vary)}")
+    fixed = len(controllers.labels) * len(scenarios) * len(seeds)  # rollouts per gain point
+    size = {"points": 1}
+
+    def room(key: str, n: int) -> None:
+        """Refuse, before any value is built, a grid axis that takes the job past memory.max_rollouts."""
+        if fixed * size["points"] * n > memory.max_rollouts:
+            raise ConfigError(f"{key}: n = {n:,} makes the job at least {fixed * size['points'] * n:,} rollouts "
+                              f"(controllers x scenarios x points x seeds), more than memory.max_rollouts = {memory.max_rollouts:,}; "
+                              "shrink the grid or raise memory.max_rollouts (or --max-rollouts)")
+
+    varied = []
+    for n, v in enumerate(vary):
+        varied.append(_parse_varied(v, f"vary[{n}]", method, room))
+        size["points"] *= len(varied[-1].values) if varied[-1].values is not None else 1
+    varied = tuple(varied)
+    labels = [v.label for v in varied]
+    for v, other in itertools.combinations(varied, 2):
+        if v.gain == other.gain and set(v.axes) & set(other.axes) or (v.gain == other.gain == "delta"):
+            raise ConfigError(f"vary: {v.label} and {other.label} set the same gain on the same axis")
+    n_points = math.prod(len(v.values) for v in varied) if method == "grid" else budget
+    n_rollouts = len(controllers.labels) * len(scenarios) * n_points * len(seeds)
+    check_size(n_rollouts, memory, f"controllers x scenarios x points x seeds = {len(controllers.labels)} x {len(scenarios)} x {n_points:,} x {len(seeds)}")
+    samples = None if method == "grid" else sample_points(varied, method, budget, sample_seed)
+
+    integ = parse_integration(table, "sweep", max(s.horizon for s in specs))
+    check_scenario_holds(specs, integ.dt)
+    windows, step_axis = parse_metrics(table, specs[0].metrics, integ.horizon)
+    controller_options, rotor_speed = apply_limits(parse_options(table), parse_limits(table))
+    objective = check_keys(table.get("objective", {}), ("metric", "statistic"), "objective")
+    objective_metric = read_choice(objective, "metric", "objective", tuple(keep), keep[0])
+    objective_stat = read_choice(objective, "statistic", "objective", STATISTICS, "mean")
+    plots = check_keys(table.get("plots", {}), ("heatmap",), "plots")
+    heatmap = plots.get("heatmap", labels[:2] if len(labels) >= 2 else [])
+    if not isinstance(heatmap, list) or (heatmap and (len(heatmap) != 2 or any(h not in labels for h in heatmap) or heatmap[0] == heatmap[1])):
+        raise ConfigError(f"plots.heatmap must be two of the varied gains ({', '.join(labels)}); got {show(heatmap)}")
+    output_dir = parse_output(table, f"out/sweeps/{name}")
+    column = controllers.column
+    return Sweep(
+        controllers=controllers.labels, column=column, scenarios=scenarios, seeds=seeds, keep=keep,
+        varied=varied, samples=samples, method=method,
+        timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
+        options=SimulationOptions(n_steps=integ.n_steps, step_axis=step_axis, controller=controller_options,
+                                  effects=EffectOptions(rotors=rotor_speed is not None)),
+        vehicle=vehicle_with_limits(rotor_speed),
+        memory_budget_mb=memory.budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
+        identity={"config": {k: v for k, v in table.items() if k not in ("memory", "output")}, "quadjax": __version__,
+                  # what the names stand for, so that an edited preset or scenario file makes a different job
+                  "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers.labels},
+                  "scenarios": {spec.name: [spec.horizon, spec.metrics, jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), spec.scenario)]
+                                for spec in specs}},
+        output_dir=output_dir,
+    )
+
+
+def load_sweep(path, max_rollouts: int | None = None) -> Sweep:
+    return parse_sweep(load_toml(path), max_rollouts, Path(path).stem)
+
