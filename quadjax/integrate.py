@@ -1,4 +1,4 @@
-"""Fixed-step explicit integrators over pytrees. The scan driver lives in ``simulate``."""
+"""Fixed-step explicit integrators over pytrees (one step each); the time scan is ``quadjax.rollout.scan``."""
 
 from __future__ import annotations
 

@@ -10,6 +10,7 @@ a hypothesis generator that mutates every shipped config kind.
 from __future__ import annotations
 
 import copy
+import os
 import math
 import sys
 import time
@@ -453,8 +454,14 @@ def mutations(draw):
     return folder, table, fragments
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+# QUADJAX_MUTATIONS raises the number of examples (the closing notes' counts were made with 2,000), and
+# QUADJAX_MUTATION_LOG names a file that receives one "kind<TAB>refused line" row per case.
+@settings(max_examples=int(os.environ.get("QUADJAX_MUTATIONS", "120")), deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(mutations())
 def test_any_mutation_of_a_shipped_config_is_refused_in_one_line(tmp_path_factory, no_job, case):
     folder, table, fragments = case
-    refused(tmp_path_factory.mktemp("m"), folder, table, *fragments)
+    line = refused(tmp_path_factory.mktemp("m"), folder, table, *fragments)
+    if os.environ.get("QUADJAX_MUTATION_LOG"):
+        with open(os.environ["QUADJAX_MUTATION_LOG"], "a") as log:
+            log.write(f"{folder}\t{line.strip()}\n")
