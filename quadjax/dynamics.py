@@ -1,4 +1,4 @@
-"""The plant, eq. (4), for one vehicle, and the rotor mixing of eq. (2) and its inverse (limits: ``quadjax.effects``)."""
+"""The plant, eq. (4), for one vehicle, and the rotor mixing of eq. (2) and its inverse (limits: ``quadjax.effects``).
 
 State layout: generalised coordinates ``q = (x, y, z, phi, theta, psi)`` and their rates
 ``q_dot``, each of shape (6,). The paper's x_1..x_12 interleave the two; keeping them apart

@@ -233,7 +233,7 @@ def test_row5_duplicates_in_every_kind(tmp_path, no_job, folder, name, path, val
     ("sweeps", SWEEP_GRID, lambda t: t["vary"][0].update(range=[0.0, 1.0]), "vary[0].range"),
     ("sweeps", SWEEP_GRID, lambda t: t["vary"][1].update(log=True), "vary[1].log"),
     ("sweeps", SWEEP_GRID, lambda t: t["sampling"].update(budget=4), "sampling.budget"),
-    ("sweeps", SWEEP_GRID, lambda t: t["controller"].update(gains_file="g.toml"), "controller.gains_file"),
+    ("sweeps", SWEEP_GRID, lambda t: t.update(controller={"gains_file": ["g.toml"], "column": "hover"}), "controller.column"),
     ("sweeps", SWEEP_GRID, lambda t: t.setdefault("integration", {}).update(save_every=10), "integration.save_every"),
     ("studies", STUDY, lambda t: t.update(intensity={"parameter": "wind", "values": [1.0]}), "intensity"),
     ("studies", STUDY, lambda t: t["sampling"].update(method="sobol"), "sampling.method"),

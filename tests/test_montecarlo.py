@@ -239,6 +239,20 @@ def test_shipped_studies_parse():
 # --- statistics ----------------------------------------------------------------------------------
 
 
+def test_a_study_from_gains_files_runs_the_files_gains(tmp_path):
+    """controller.gains_file (a path or a list) in a study: each file is a controller, labelled by its name."""
+    from quadjax.config import write_gains_file
+
+    tuned = load_preset("IAIBSMC", "hover")._replace(k=load_preset("IAIBSMC", "hover").k * 0.5)
+    write_gains_file(tmp_path / "tuned.toml", tuned)
+    study = mc.load_study(write_toml(tmp_path / "s.toml", study_table(controller={"gains_file": ["tuned.toml"]})))
+    assert study.controllers == ("tuned",) and study.column == ""
+    np.testing.assert_allclose(np.asarray(study.gains[0].k), np.asarray(tuned.k), rtol=1e-6)
+    preset = mc.parse_study(study_table())
+    assert [np.asarray(g.k).tolist() for g in preset.gains] == [np.asarray(load_preset(c, "hover").k).tolist() for c in ("IAIBSMC", "AIBC")]
+    assert study.identity["presets"]["tuned"] != preset.identity["presets"]["IAIBSMC"]  # an edited file is another job
+
+
 def test_wilson_interval_known_values():
     low, high = mc.wilson_interval(0, 10)
     assert low == 0.0 and high == pytest.approx(0.27753, abs=1e-5)

@@ -217,6 +217,29 @@ def test_grid_points_are_computed_per_index_not_materialised():
     np.testing.assert_array_equal(gains[:, others], np.repeat(preset_table(sweep)[:1, others], len(rows), axis=0))
 
 
+def test_a_sweep_from_gains_files_varies_only_the_named_gains(tmp_path):
+    """controller.gains_file (a list in a sweep): the gains not varied are the file's, not Table II's."""
+    from quadjax.config import load_gains_file, load_preset, write_gains_file
+    from quadjax.sweep import gain_rows, load_sweep, preset_table
+
+    tuned = load_preset("IAIBSMC", "hover")._replace(c_i=load_preset("IAIBSMC", "hover").c_i * 1.5, delta=0.07)
+    write_gains_file(tmp_path / "tuned.toml", tuned)
+    write_gains_file(tmp_path / "paper.toml", load_preset("AIBC", "tracking"))
+    config = write_toml(tmp_path / "s.toml", edit(controller={"gains_file": ["tuned.toml", "paper.toml"]}))  # relative to the config
+    sweep = load_sweep(config)
+    assert sweep.controllers == ("tuned", "paper") and sweep.n_rollouts == 2 * 2 * 2
+    rows = gain_rows(sweep, preset_table(sweep), np.array([0, 0, 1]), np.array([0, 1, 1]))
+    epsilon = GAIN_COLUMNS.index("epsilon_x")
+    for row, gains, value in zip(rows, [tuned, tuned, load_gains_file(tmp_path / "paper.toml")], [1.0, 3.0, 3.0]):
+        expected = np.concatenate([np.asarray(getattr(gains, g), dtype=float).reshape(-1) for g in GAIN_NAMES])
+        expected[epsilon : epsilon + 2] = value  # the varied gain, on x and y only
+        np.testing.assert_allclose(row, expected, rtol=1e-6)
+    with pytest.raises(ConfigError, match=r"controller.gains_file\[1\] = .*no_such.toml.* does not exist"):
+        parse_sweep(edit(controller={"gains_file": [str(tmp_path / "tuned.toml"), str(tmp_path / "no_such.toml")]}))
+    with pytest.raises(ConfigError, match='two files are named "tuned"'):
+        parse_sweep(edit(controller={"gains_file": [str(tmp_path / "tuned.toml"), str(tmp_path / "tuned.toml")]}))
+
+
 def unit_coordinates(points: np.ndarray, varied) -> np.ndarray:
     """Map sampled points back to [0, 1] per dimension (in log space for log = true)."""
     low = np.array([v.low for v in varied])

@@ -3,7 +3,7 @@
 The kinds are ``simulate``, ``sweep``, ``study`` (``quadjax montecarlo``) and ``tune``. Shared:
 
     [controller]   preset (a name; a list of names where several run: sweep, study), column,
-                   gains_file (simulate, tune: one gain set instead of a preset)
+                   gains_file (instead of a preset: one path; in sweeps and studies a list of paths)
     scenario       a name; a list of names (sweep, tune); an inline scenario table (simulate)
     seeds          a seed set: a count N (seeds 0..N-1), a list, or {first, count}
                    (simulate: one seed; tune: [seeds] train / validation / test, each a seed set)
@@ -58,12 +58,12 @@ OLD_TOP_KEYS = {  # the old dialect's top-level keys -> their replacement
 
 @dataclasses.dataclass(frozen=True)
 class Controllers:
-    """The gain sets a config runs: presets (Table II) of one column, or one gains file."""
+    """The gain sets a config runs: presets (Table II) of one column, or gains files."""
 
     labels: tuple  # preset names, or the gains file's stem
     gains: tuple  # Gains per label
     column: str  # the presets' column (hover, tracking); "" for a gains file
-    gains_file: Path | None = None
+    gains_file: Path | tuple | None = None  # the file (several in a sweep or study), or None for presets
 
     @property
     def presets(self) -> tuple:
@@ -71,19 +71,30 @@ class Controllers:
 
 
 def parse_controller(top: dict, kind: str, base_dir: Path = Path(".")) -> Controllers:
-    """``[controller]``: preset (+ column), or gains_file (simulate, tune)."""
+    """``[controller]``: preset (+ column), or gains_file (one path; a list of paths in sweeps and studies)."""
     where = "controller"
     table = check_keys(top.get(where, {}), ("preset", "column", "gains_file"), where,
                        moved={"presets": "use controller.preset (a name or a list)"})
-    if "gains_file" in table and kind in MULTI:
-        raise ConfigError(f"{where}.gains_file applies to simulate and tune configs; a {kind} runs presets (controller.preset)")
     if ("preset" in table) == ("gains_file" in table):
         raise ConfigError(f"{where} needs exactly one of 'preset' ({', '.join(CONTROLLERS)}) or 'gains_file' (a path)")
     if "gains_file" in table:
         if "column" in table:  # it would be silently ignored
             raise ConfigError(f"{where}.column applies to a preset only; a gains file holds one gain set")
-        path = read_path(table, "gains_file", where, base_dir)
-        return Controllers((path.stem,), (load_gains_file(path, f"{where}.gains_file"),), "", path)
+        value = table["gains_file"]
+        if isinstance(value, list) and kind not in MULTI:
+            raise ConfigError(f"{where}.gains_file must be one path here (this config kind runs one gain set); got {show(value)}")
+        if isinstance(value, list) and not value:
+            raise ConfigError(f"{where}.gains_file must be a path or a non-empty list of paths; got []")
+        entries = value if isinstance(value, list) else [value]
+        paths = ((read_path(table, "gains_file", where, base_dir),) if not isinstance(value, list) else
+                 tuple(read_path(dict(enumerate(value)), n, f"{where}.gains_file", base_dir) for n in range(len(value))))
+        labels = tuple(path.stem for path in paths)
+        twice = sorted({label for label in labels if labels.count(label) > 1})
+        if twice:
+            raise ConfigError(f"{where}.gains_file: two files are named {show(twice[0])} (a gains file's name labels its rows); "
+                              f"got {show(value)}")
+        gains = tuple(load_gains_file(path, f"{where}.gains_file") for path in paths)
+        return Controllers(labels, gains, "", paths[0] if len(paths) == 1 else paths)
     presets = read_names(table, "preset", where, CONTROLLERS, single=kind not in MULTI, what="presets")
     column = read_choice(table, "column", where, COLUMNS, DEFAULTS["controller.column"])
     return Controllers(presets, tuple(load_preset(p, column) for p in presets), column)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from quadjax.closed_loop import Scenario
-from quadjax.config import load_preset, load_scenario
+from quadjax.config import load_scenario
 from quadjax.engine import Job, run_job, size_line
 from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
 from quadjax.tree import stack_numpy
@@ -37,7 +37,7 @@ def tracking_error(saved) -> dict:
 
 def build_job(study: Study, trials: Trials | None = None) -> Job:
     trials = trials or draw_trials(study)
-    gains = [load_preset(c, study.column) for c in study.controllers]
+    gains = list(study.gains)
     gains = stack_numpy(gains)
     reference = jax.tree_util.tree_map(np.asarray, load_scenario(study.scenario).scenario.reference)
     nominal = jax.tree_util.tree_map(lambda x: np.asarray(x, float), PAPER_VEHICLE)

@@ -16,7 +16,7 @@ import numpy as np
 from quadjax import __version__, wind
 from quadjax.config import (
     MAX_SEED, PART_KINDS, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top,
-    default_save_every, gains_to_table, hold_steps, load_preset, load_toml, parse_controller, parse_integration,
+    default_save_every, gains_to_table, hold_steps, load_toml, parse_controller, parse_integration,
     parse_limits, parse_memory, parse_metrics, parse_options, parse_output, parse_scenarios, read_bool, read_choice,
     read_int, read_names, read_number, read_vector, show,
 )
@@ -100,6 +100,7 @@ class Study:
     kind: str
     controllers: tuple
     column: str
+    gains: tuple  # the Gains of each controller: its preset, or its gains file
     scenario: str
     trials: int
     seed: int
@@ -368,7 +369,7 @@ def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | Non
     ecdf = read_names(plots, "ecdf", "plots", METRICS, ("mse_x", "max_error_x"), what="metrics")
     budget = memory.budget_mb
     return Study(
-        kind=kind, controllers=tuple(controllers), column=column, scenario=scenario, trials=trials, seed=seed,
+        kind=kind, controllers=tuple(controllers), column=column, gains=ctrl.gains, scenario=scenario, trials=trials, seed=seed,
         uncertainty=spreads, initial=initial, parts=parts, wind=wind_spec, sensors=sensors, actuators=actuators,
         failure=failure, intensity=intensity, levels=levels, timing=make_timing(dt, **windows, horizon=horizon),
         n_steps=n_steps, save_every=save_every, step_axis=step_axis, controller_options=controller_options,
@@ -376,7 +377,7 @@ def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | Non
         identity={"config": {k: v for k, v in table.items() if k not in NOT_HASHED}, "quadjax": __version__, "job": "montecarlo",
                   "save_every": save_every,  # from plots.envelope_points: it changes the stored trajectories
                   # what the names stand for, so that an edited preset or scenario file makes a different job
-                  "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers},
+                  "presets": {c: gains_to_table(g) for c, g in zip(controllers, ctrl.gains)},
                   "scenario": [spec.horizon, spec.metrics, jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), spec.scenario)]},
     )
 

@@ -7,7 +7,6 @@ import itertools
 import jax.numpy as jnp
 import numpy as np
 
-from quadjax.config import load_preset
 from quadjax.control import GAIN_NAMES, Gains
 from quadjax.disturbances import AXES
 
@@ -42,13 +41,13 @@ def sample_points(varied: tuple, method: str, budget: int, seed: int) -> np.ndar
 
 
 def preset_table(sweep) -> np.ndarray:
-    """Each controller's preset gains flattened to the columns of ``GAIN_COLUMNS``, (C, 49)."""
-    return np.stack([np.concatenate([np.asarray(getattr(load_preset(name, sweep.column), g), dtype=float).reshape(-1) for g in GAIN_NAMES])
-                     for name in sweep.controllers])
+    """Each controller's starting gains (preset or gains file) flattened to the columns of ``GAIN_COLUMNS``, (C, 49)."""
+    return np.stack([np.concatenate([np.asarray(getattr(gains, g), dtype=float).reshape(-1) for g in GAIN_NAMES])
+                     for gains in sweep.gains])
 
 
 def gain_rows(sweep, presets: np.ndarray, controller: np.ndarray, point: np.ndarray) -> np.ndarray:
-    """Gain vectors (n, 49) of rollouts: the controller's preset with the point's values substituted.
+    """Gain vectors (n, 49) of rollouts: the controller's starting gains with the point's values substituted.
 
     Built per chunk of rollouts, so a large grid never exists as one (controllers x points) table.
     """

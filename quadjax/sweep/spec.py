@@ -15,7 +15,7 @@ import numpy as np
 from quadjax import __version__
 from quadjax.config import (
     MAX_SEED, ConfigError, apply_limits, check_keys, check_number, check_scenario_holds, check_size, check_top, gains_to_table,
-    is_finite, load_preset, load_toml, parse_controller, parse_integration, parse_limits, parse_memory,
+    is_finite, load_toml, parse_controller, parse_integration, parse_limits, parse_memory,
     parse_metrics, parse_options, parse_output, parse_scenarios, parse_seeds, read_bool, read_choice, read_int, read_names,
     show, vehicle_with_limits,
 )
@@ -57,6 +57,7 @@ class Varied:
 class Sweep:
     controllers: tuple
     column: str
+    gains: tuple  # the Gains each controller's points start from: its preset, or its gains file
     scenarios: tuple
     seeds: tuple
     keep: tuple
@@ -165,11 +166,11 @@ def _parse_varied(entry, where: str, method: str, room) -> Varied:
     return Varied(gain, axes, None, low, high, log)
 
 
-def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep") -> Sweep:
+def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep", base_dir: Path = Path(".")) -> Sweep:
     """Validate a sweep config and size it (refused beyond memory.max_rollouts) before any point is built."""
     check_top(table, SWEEP_KEYS, "sweep", required=("controller", "scenario", "vary"))
     memory = parse_memory(table, "sweep", max_rollouts)
-    controllers = parse_controller(table, "sweep")
+    controllers = parse_controller(table, "sweep", base_dir)
     specs = parse_scenarios(table, "sweep")
     scenarios = tuple(spec.name for spec in specs)
     seeds = parse_seeds(table, "sweep", memory.max_rollouts)
@@ -229,7 +230,7 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
     output_dir = parse_output(table, f"out/sweeps/{name}")
     column = controllers.column
     return Sweep(
-        controllers=controllers.labels, column=column, scenarios=scenarios, seeds=seeds, keep=keep,
+        controllers=controllers.labels, column=column, gains=controllers.gains, scenarios=scenarios, seeds=seeds, keep=keep,
         varied=varied, samples=samples, method=method,
         timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
         options=SimulationOptions(n_steps=integ.n_steps, step_axis=step_axis, controller=controller_options,
@@ -238,7 +239,7 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
         memory_budget_mb=memory.budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
         identity={"config": {k: v for k, v in table.items() if k not in ("memory", "output")}, "quadjax": __version__,
                   # what the names stand for, so that an edited preset or scenario file makes a different job
-                  "presets": {c: gains_to_table(load_preset(c, column)) for c in controllers.labels},
+                  "presets": {c: gains_to_table(g) for c, g in zip(controllers.labels, controllers.gains)},
                   "scenarios": {spec.name: [spec.horizon, spec.metrics, jax.tree_util.tree_map(lambda x: np.asarray(x).tolist(), spec.scenario)]
                                 for spec in specs}},
         output_dir=output_dir,
@@ -246,5 +247,5 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
 
 
 def load_sweep(path, max_rollouts: int | None = None) -> Sweep:
-    return parse_sweep(load_toml(path), max_rollouts, Path(path).stem)
+    return parse_sweep(load_toml(path), max_rollouts, Path(path).stem, Path(path).parent)
 
