@@ -27,6 +27,7 @@ from quadjax import cli
 from quadjax.config import ConfigError, load_gains_file, load_preset, load_simulate
 from quadjax.control import GAIN_NAMES
 from quadjax.disturbances import AXES
+from quadjax.montecarlo import wilson_interval
 from quadjax.sweep import GAIN_COLUMNS, STATISTICS, Varied, parse_sweep, run_sweep, sample_points, write_results
 from conftest import CompileCounter
 
@@ -348,6 +349,9 @@ def check_tables(sweep, out: Path) -> dict:
         assert len(group) == len(sweep.seeds) == int(row["n_seeds"])
         diverged = np.array([r["diverged"] == "1" for r in group])
         np.testing.assert_allclose(as_float(row["divergence_rate"]), diverged.mean(), rtol=1e-6)
+        low, high = wilson_interval(diverged.sum(), len(diverged))
+        np.testing.assert_allclose([as_float(row["divergence_low"]), as_float(row["divergence_high"])], [low, high], rtol=1e-6)
+        assert as_float(row["divergence_low"]) <= diverged.mean() <= as_float(row["divergence_high"])
         for d, v in enumerate(sweep.varied):
             np.testing.assert_allclose(as_float(row[v.label]), sweep.points[int(row["point"]), d], rtol=1e-6)
         for m in sweep.keep:

@@ -10,6 +10,7 @@ import numpy as np
 
 from quadjax.config import write_gains_file
 from quadjax.io import write_csv
+from quadjax.montecarlo.analysis import wilson_interval
 from quadjax.sweep.points import GAIN_COLUMNS, gain_rows, preset_table, unflatten_gains
 from quadjax.sweep.spec import STATISTICS, Sweep
 from quadjax.tree import index
@@ -43,6 +44,9 @@ def aggregate(sweep: Sweep, results: dict) -> dict:
     order = np.argsort(results["index"])
     diverged = results["diverged"][order].reshape(shape)
     out = {"divergence_rate": diverged.mean(axis=-1)}
+    # 95 % Wilson interval of the divergence rate over the seeds: with few seeds, 0 of 8 diverged
+    # still allows a rate up to 32 %.
+    out["divergence_low"], out["divergence_high"] = wilson_interval(diverged.sum(axis=-1), diverged.shape[-1])
     for m in sweep.keep:
         values = np.where(diverged, np.nan, results[m][order].reshape(shape).astype(float))
         with np.errstate(all="ignore"), _quiet_nan():
@@ -95,7 +99,7 @@ def write_results(sweep: Sweep, results: dict, out: Path, notes: list | None = N
     stats = aggregate(sweep, results)
     C, Sc, P = len(sweep.controllers), len(sweep.scenarios), sweep.n_points
     cc, ss, pp = (a.reshape(-1) for a in np.meshgrid(np.arange(C), np.arange(Sc), np.arange(P), indexing="ij"))
-    stat_names = ["divergence_rate"] + [f"{m}_{s}" for m in sweep.keep for s in STATISTICS]
+    stat_names = ["divergence_rate", "divergence_low", "divergence_high"] + [f"{m}_{s}" for m in sweep.keep for s in STATISTICS]
     header = ["controller", "scenario", "point", *(v.label for v in sweep.varied), "n_seeds", *stat_names]
     columns = [np.asarray(sweep.controllers)[cc], np.asarray(sweep.scenarios)[ss], pp, *sweep.points[pp].T,
                np.full(len(pp), len(sweep.seeds))] + [stats[n].reshape(-1) for n in stat_names]
