@@ -241,6 +241,52 @@ def test_a_sweep_from_gains_files_varies_only_the_named_gains(tmp_path):
         parse_sweep(edit(controller={"gains_file": [str(tmp_path / "tuned.toml"), str(tmp_path / "tuned.toml")]}))
 
 
+def test_a_table_of_gain_sets_is_the_sweeps_points(tmp_path):
+    """sampling.method = "table": the rows of a CSV are the gain points (columns: gain, gain_axis, gain[axes], delta)."""
+    from quadjax.sweep import gain_rows, load_sweep, preset_table
+
+    (tmp_path / "points.csv").write_text("k_x,\"epsilon[x,y]\",delta\n0.5,2.0,0.05\n1.5,3.0,0.1\n\n2.5,4.0,0.2\n")
+    table = edit(sampling={"method": "table", "file": "points.csv"}, vary=None)
+    sweep = load_sweep(write_toml(tmp_path / "s.toml", table))
+    assert [v.label for v in sweep.varied] == ["k[x]", "epsilon[x,y]", "delta"] and sweep.n_points == 3
+    np.testing.assert_array_equal(sweep.points, [[0.5, 2.0, 0.05], [1.5, 3.0, 0.1], [2.5, 4.0, 0.2]])
+    rows = gain_rows(sweep, preset_table(sweep), np.zeros(3, int), np.arange(3))
+    preset = preset_table(sweep)[0]
+    k, epsilon = GAIN_COLUMNS.index("k_x"), GAIN_COLUMNS.index("epsilon_x")
+    np.testing.assert_array_equal(rows[:, k], [0.5, 1.5, 2.5])
+    np.testing.assert_array_equal(rows[:, k + 1], [preset[k + 1]] * 3)  # k_y is not in the table
+    np.testing.assert_array_equal(rows[:, epsilon : epsilon + 2], [[2.0, 2.0], [3.0, 3.0], [4.0, 4.0]])
+    np.testing.assert_array_equal(rows[:, -1], [0.05, 0.1, 0.2])
+    edited = tmp_path / "points.csv"
+    digest = sweep.identity["points_table"]
+    edited.write_text("k_x,\"epsilon[x,y]\",delta\n0.5,2.0,0.05\n")
+    assert load_sweep(tmp_path / "s.toml").identity["points_table"] != digest  # an edited table is another job
+
+    def refused(text, *fragments, **changes):
+        (tmp_path / "bad.csv").write_text(text)
+        config = write_toml(tmp_path / "bad.toml", {**edit(sampling={"method": "table", "file": "bad.csv"}, vary=None), **changes})
+        with pytest.raises(ConfigError) as info:
+            load_sweep(config)
+        for fragment in fragments:
+            assert fragment in str(info.value), (fragment, str(info.value))
+
+    refused("k_w\n1.0\n", "sampling.file", "unknown column", "k_w")
+    refused("kk\n1.0\n", "unknown column", "kk")
+    refused("delta[x]\n1.0\n", "delta is one scalar")
+    refused("k\nnan\n", "row 2, column k", "finite number >= 0", "nan")
+    refused("k\n-1\n", "row 2, column k", "-1")
+    refused("c_i\n0\n", "> 0 for c_i and delta")
+    refused("k,k_x\n1,2\n", "k and k[x] set the same gain on the same axis")
+    refused("k\n", "at least one row")
+    refused("k,delta\n1\n", "row 2 has 1 values for 2 columns")
+    refused("k\n1\n", "vary does not apply", vary=[{"gain": "k", "values": [1.0]}])
+    refused("k\n1\n", "sampling.budget is for method = random", sampling={"method": "table", "file": "bad.csv", "budget": 3})
+    with pytest.raises(ConfigError, match="sampling.file = .*missing.csv.* does not exist"):
+        parse_sweep(edit(sampling={"method": "table", "file": str(tmp_path / "missing.csv")}, vary=None))
+    with pytest.raises(ConfigError, match=r"sampling.file is for method = \"table\""):
+        parse_sweep(edit(sampling={"method": "grid", "file": "x.csv"}))
+
+
 def unit_coordinates(points: np.ndarray, varied) -> np.ndarray:
     """Map sampled points back to [0, 1] per dimension (in log space for log = true)."""
     low = np.array([v.low for v in varied])

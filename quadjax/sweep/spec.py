@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
+import hashlib
 import itertools
 import math
+import re
 from pathlib import Path
 from typing import Callable
 
@@ -17,7 +20,7 @@ from quadjax.config import (
     MAX_SEED, ConfigError, apply_limits, check_keys, check_number, check_scenario_holds, check_size, check_top, gains_to_table,
     is_finite, load_toml, parse_controller, parse_integration, parse_limits, parse_memory,
     parse_metrics, parse_options, parse_output, parse_scenarios, parse_seeds, read_bool, read_choice, read_int, read_names,
-    show, vehicle_with_limits,
+    read_path, show, vehicle_with_limits,
 )
 from quadjax.control import GAIN_NAMES
 from quadjax.disturbances import AXES
@@ -27,7 +30,7 @@ from quadjax.params import PAPER_VEHICLE
 from quadjax.simulate import SimulationOptions, make_timing
 from quadjax.sweep.points import sample_points
 
-METHODS = ("grid", "random", "lhs", "sobol")
+METHODS = ("grid", "random", "lhs", "sobol", "table")
 STATISTICS = ("mean", "median", "p95", "worst")
 SWEEP_KEYS = ("controller", "scenario", "seeds", "keep", "vary", "sampling", "integration",
               "options", "limits", "metrics", "memory", "objective", "plots", "output")
@@ -166,19 +169,80 @@ def _parse_varied(entry, where: str, method: str, room) -> Varied:
     return Varied(gain, axes, None, low, high, log)
 
 
-def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep", base_dir: Path = Path(".")) -> Sweep:
-    """Validate a sweep config and size it (refused beyond memory.max_rollouts) before any point is built."""
-    check_top(table, SWEEP_KEYS, "sweep", required=("controller", "scenario", "vary"))
-    memory = parse_memory(table, "sweep", max_rollouts)
-    controllers = parse_controller(table, "sweep", base_dir)
-    specs = parse_scenarios(table, "sweep")
-    scenarios = tuple(spec.name for spec in specs)
-    seeds = parse_seeds(table, "sweep", memory.max_rollouts)
-    metric_names = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
-    keep = read_names(table, "keep", "", metric_names, DEFAULT_KEEP, what="metrics")
-    sampling = check_keys(table.get("sampling", {}), ("method", "budget", "seed"), "sampling",
-                          moved={"trials": "sampling.trials applies to studies; a sweep samples sampling.budget points"})
-    method = read_choice(sampling, "method", "sampling", METHODS, "grid")
+_COLUMN = re.compile(r"^(?P<gain>[a-z_]+?)(?:_(?P<axis>[xyz]|phi|theta|psi)|\[(?P<axes>[a-z,]+)\])?$")
+
+
+def _column_varied(header: str, where: str) -> Varied:
+    """A points-table column: ``gain`` (all axes, tied), ``gain_axis`` (one axis), ``gain[ax,...]`` (tied axes), ``delta``."""
+    match = _COLUMN.match(header.strip())
+    gain = match and match["gain"]
+    if gain not in GAIN_NAMES:
+        raise ConfigError(f"{where}: unknown column {show(header)}; a column is a gain ({', '.join(GAIN_NAMES)}), "
+                          "optionally with one axis (k_x) or tied axes (k[x,y])")
+    names = [match["axis"]] if match["axis"] else match["axes"].split(",") if match["axes"] else []
+    if gain == "delta" and names:
+        raise ConfigError(f"{where}: column {show(header)}: delta is one scalar for all axes")
+    if any(a not in AXES for a in names) or len(set(names)) != len(names):
+        raise ConfigError(f"{where}: column {show(header)}: axes must be distinct names from {', '.join(AXES)}")
+    axes = () if gain == "delta" else tuple(AXES.index(a) for a in names) if names else tuple(range(6))
+    return Varied(gain, axes, None)
+
+
+def read_points_table(path: Path, where: str, max_points: int) -> tuple:
+    """(varied, points (P, D)) from a CSV of gain points: a header of gain columns, one row per point."""
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{where}: cannot read {path}: {exc}") from None
+    rows = [r for r in rows if any(cell.strip() for cell in r)]
+    if len(rows) < 2:
+        raise ConfigError(f"{where}: {path} needs a header of gain columns and at least one row of values")
+    if len(rows) - 1 > max_points:
+        raise ConfigError(f"{where}: {path} has {len(rows) - 1:,} points, more than memory.max_rollouts = {max_points:,} allows; "
+                          "shrink the table or raise memory.max_rollouts (or --max-rollouts)")
+    varied = tuple(_column_varied(h, f"{where} ({path.name})") for h in rows[0])
+    points = np.empty((len(rows) - 1, len(varied)))
+    for n, row in enumerate(rows[1:]):
+        if len(row) != len(varied):
+            raise ConfigError(f"{where}: {path.name} row {n + 2} has {len(row)} values for {len(varied)} columns")
+        for d, (cell, v) in enumerate(zip(row, varied)):
+            try:
+                value = float(cell)
+            except ValueError:
+                value = math.nan
+            if not is_finite(value) or value < 0 or (v.gain in ("c_i", "delta") and value <= 0):
+                raise ConfigError(f"{where}: {path.name} row {n + 2}, column {rows[0][d]}: a gain must be a finite number >= 0 "
+                                  f"(> 0 for c_i and delta); got {show(cell)}")
+            points[n, d] = value
+    return varied, points
+
+
+def _table_points(table: dict, sampling: dict, base_dir: Path, max_points: int) -> tuple:
+    """``sampling.method = "table"``: the gain points are the rows of ``sampling.file`` (a CSV); no [[vary]]."""
+    for key in ("budget", "seed"):
+        if key in sampling:
+            raise ConfigError(f"sampling.{key} is for method = random, lhs or sobol; a table's points are its rows")
+    if "vary" in table:
+        raise ConfigError("vary does not apply with sampling.method = \"table\": the columns of sampling.file are the varied gains")
+    if "file" not in sampling:
+        raise ConfigError("sampling.file (a CSV of gain points) is required with sampling.method = \"table\"")
+    path = read_path(sampling, "file", "sampling", base_dir)
+    varied, points = read_points_table(path, "sampling.file", max(max_points, 1))
+    _check_overlap(varied, "sampling.file")
+    return varied, points, hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _check_overlap(varied: tuple, where: str) -> None:
+    for v, other in itertools.combinations(varied, 2):
+        if v.gain == other.gain and set(v.axes) & set(other.axes) or (v.gain == other.gain == "delta"):
+            raise ConfigError(f"{where}: {v.label} and {other.label} set the same gain on the same axis")
+
+
+def _varied_points(table: dict, sampling: dict, method: str, fixed: int, memory) -> tuple:
+    """[[vary]] with a grid (points computed per index: samples None) or sampled ranges: (varied, samples)."""
+    if "file" in sampling:
+        raise ConfigError(f"sampling.file is for method = \"table\"; with {method} the points come from [[vary]]")
     budget = 0
     if method != "grid":
         if "budget" not in sampling:
@@ -187,12 +251,13 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
     elif "budget" in sampling:
         raise ConfigError("sampling.budget is for method = random, lhs or sobol; a grid's size comes from its values")
     sample_seed = read_int(sampling, "seed", "sampling", 0, maximum=MAX_SEED, what="(seeds are uint32)")
+    if "vary" not in table:
+        raise ConfigError("missing key 'vary' (an array of tables [[vary]] with gain = ...), or use sampling.method = \"table\"")
     vary = table["vary"]
     if not isinstance(vary, list) or not vary:
         raise ConfigError("vary must be a non-empty array of tables ([[vary]] with gain = ...)")
     if len(vary) > 64:
         raise ConfigError(f"vary: at most 64 varied gains; got {len(vary)}")
-    fixed = len(controllers.labels) * len(scenarios) * len(seeds)  # rollouts per gain point
     size = {"points": 1}
 
     def room(key: str, n: int) -> None:
@@ -207,14 +272,33 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
         varied.append(_parse_varied(v, f"vary[{n}]", method, room))
         size["points"] *= len(varied[-1].values) if varied[-1].values is not None else 1
     varied = tuple(varied)
-    labels = [v.label for v in varied]
-    for v, other in itertools.combinations(varied, 2):
-        if v.gain == other.gain and set(v.axes) & set(other.axes) or (v.gain == other.gain == "delta"):
-            raise ConfigError(f"vary: {v.label} and {other.label} set the same gain on the same axis")
-    n_points = math.prod(len(v.values) for v in varied) if method == "grid" else budget
+    _check_overlap(varied, "vary")
+    return varied, None if method == "grid" else sample_points(varied, method, budget, sample_seed)
+
+
+def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep", base_dir: Path = Path(".")) -> Sweep:
+    """Validate a sweep config and size it (refused beyond memory.max_rollouts) before any point is built."""
+    check_top(table, SWEEP_KEYS, "sweep", required=("controller", "scenario"))
+    memory = parse_memory(table, "sweep", max_rollouts)
+    controllers = parse_controller(table, "sweep", base_dir)
+    specs = parse_scenarios(table, "sweep")
+    scenarios = tuple(spec.name for spec in specs)
+    seeds = parse_seeds(table, "sweep", memory.max_rollouts)
+    metric_names = tuple(m for m in METRIC_NAMES if m not in ("diverged", "divergence_time"))
+    keep = read_names(table, "keep", "", metric_names, DEFAULT_KEEP, what="metrics")
+    sampling = check_keys(table.get("sampling", {}), ("method", "budget", "seed", "file"), "sampling",
+                          moved={"trials": "sampling.trials applies to studies; a sweep samples sampling.budget points"})
+    method = read_choice(sampling, "method", "sampling", METHODS, "grid")
+    fixed = len(controllers.labels) * len(scenarios) * len(seeds)  # rollouts per gain point
+    if method == "table":
+        varied, samples, table_digest = _table_points(table, sampling, base_dir, memory.max_rollouts // fixed)
+    else:
+        varied, samples = _varied_points(table, sampling, method, fixed, memory)
+        table_digest = None
+    n_points = math.prod(len(v.values) for v in varied) if samples is None else len(samples)
     n_rollouts = len(controllers.labels) * len(scenarios) * n_points * len(seeds)
     check_size(n_rollouts, memory, f"controllers x scenarios x points x seeds = {len(controllers.labels)} x {len(scenarios)} x {n_points:,} x {len(seeds)}")
-    samples = None if method == "grid" else sample_points(varied, method, budget, sample_seed)
+    labels = [v.label for v in varied]
 
     integ = parse_integration(table, "sweep", max(s.horizon for s in specs))
     check_scenario_holds(specs, integ.dt)
@@ -229,7 +313,7 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
         raise ConfigError(f"plots.heatmap must be two of the varied gains ({', '.join(labels)}); got {show(heatmap)}")
     output_dir = parse_output(table, f"out/sweeps/{name}")
     column = controllers.column
-    return Sweep(
+    sweep = Sweep(
         controllers=controllers.labels, column=column, gains=controllers.gains, scenarios=scenarios, seeds=seeds, keep=keep,
         varied=varied, samples=samples, method=method,
         timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
@@ -244,6 +328,9 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
                                 for spec in specs}},
         output_dir=output_dir,
     )
+    if table_digest:  # the table's content, so that an edited table makes a different job
+        sweep.identity["points_table"] = table_digest
+    return sweep
 
 
 def load_sweep(path, max_rollouts: int | None = None) -> Sweep:
