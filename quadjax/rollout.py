@@ -11,13 +11,15 @@ Step k (t_k = k dt, k = 0..n_steps-1):
      what the effects hold over it (sensor offset, wind noise, rotor efficiencies);
   2. the integrator advances the closed loop; its first stage gives the inputs at t_k;
   3. ``finish_step``: the metrics see the state at t_k with those inputs (``metrics.Sample``); a
-     rollout whose new state is non-finite, whose commands are non-finite, or that tilts past
-     90 degrees is frozen at its last valid state and flagged ``diverged``, its metrics frozen too.
+     rollout whose new state is non-finite, whose commands are non-finite, that tilts past
+     90 degrees, or whose position error exceeds ``SimulationOptions.divergence_position_error``
+     (a fly-away) is frozen at its last valid state and flagged ``diverged``, its metrics frozen too.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple
 
 import jax
@@ -33,6 +35,10 @@ from quadjax.metrics import MetricWindows, ReportMetrics, Sample
 from quadjax.params import Vehicle
 from quadjax.references import reference_at
 
+DIVERGENCE_POSITION_ERROR = 10.0
+"""m: the default fly-away bound. Ten times the 1 m hover step and twice the ellipse's 5 m
+amplitude (eq. 47): no rollout that still flies its reference comes near it, while one that
+drifts away (2 km at 76 deg of tilt was seen, finite and upright) no longer enters a mean."""
 
 @dataclasses.dataclass(frozen=True)
 class SimulationOptions:
@@ -53,6 +59,9 @@ class SimulationOptions:
         cotangents (what a frozen, discarded step contributes; see ``finite_cotangent``).
     segment: with ``reverse_mode``, steps per ``jax.checkpoint``-ed segment of the scan (memory
         ~ n_steps / segment + segment states instead of n_steps); 0: one plain scan.
+    divergence_position_error: m, a rollout whose position error |p - p_d| (x, y, z) exceeds this
+        counts as diverged (a fly-away: finite, upright, but gone); ``[limits]
+        divergence_position_error`` in every config kind.
     """
 
     n_steps: int = 40_000
@@ -64,6 +73,7 @@ class SimulationOptions:
     metrics: object = ReportMetrics()
     reverse_mode: bool = False
     segment: int = 0
+    divergence_position_error: float = DIVERGENCE_POSITION_ERROR
 
     def __post_init__(self):
         if not (isinstance(self.n_steps, int) and self.n_steps > 0):
@@ -78,6 +88,9 @@ class SimulationOptions:
             raise ValueError(f"integrator must be one of {tuple(INTEGRATORS)}, got {self.integrator!r}")
         if not (isinstance(self.segment, int) and self.segment >= 0):
             raise ValueError(f"segment must be a non-negative integer, got {self.segment!r}")
+        bound = self.divergence_position_error
+        if isinstance(bound, bool) or not isinstance(bound, (int, float)) or not (math.isfinite(bound) and bound > 0):
+            raise ValueError(f"divergence_position_error must be a finite number > 0 (m), got {bound!r}")
         if self.segment and (self.n_steps % self.segment or self.save_every or not self.reverse_mode):
             raise ValueError(f"segment ({self.segment}) needs reverse_mode, must divide n_steps ({self.n_steps}) "
                              "and cannot be combined with save_every")
@@ -226,7 +239,9 @@ def finish_step(carry: Carry, step, p: Params, dt, options: SimulationOptions, p
         hover_speed_squared=p.model.mass * p.model.gravity / (4.0 * p.model.thrust_coefficient),
     )
     updated = accumulator(options).update(carry.metrics, sample, p.windows, dt)
-    bad = ~_finite_sum((proposed, commanded, out.applied)) | (tilt_cosine(proposed.plant.position[3:]) <= 0.0)
+    # The new position against the step's reference at t_k: a reference moves << the bound in dt.
+    away = jnp.sum((proposed.plant.position[:3] - out.reference.position[:3]) ** 2) > options.divergence_position_error**2
+    bad = ~_finite_sum((proposed, commanded, out.applied)) | (tilt_cosine(proposed.plant.position[3:]) <= 0.0) | away
     diverged = carry.diverged | bad
     keep = lambda old, new: jnp.where(diverged, old, new)
     saved = TrajectorySample(

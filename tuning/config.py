@@ -37,6 +37,7 @@ from quadjax.config import (
     parse_scenarios, read_bool, read_choice, read_int, read_names, read_number, read_seed_set, scenario_names, show,
 )
 from quadjax.control import Gains
+from quadjax.rollout import DIVERGENCE_POSITION_ERROR
 
 from tuning.loss import GRADIENT_MODES, LossTerms
 from tuning.params import AXES, TRANSFORMS, TUNABLE, Entry, ParamSpec
@@ -125,6 +126,7 @@ class TuningConfig:
     fingerprint: str  # hash of everything that determines the optimisation (for --resume)
     source: dict = dataclasses.field(repr=False, compare=False, default_factory=dict)
     n_rollouts: int = 0  # training and validation rollouts at most (early stopping can end sooner)
+    divergence_position_error: float = DIVERGENCE_POSITION_ERROR  # m, limits.divergence_position_error (the fly-away bound)
 
 
 # --- pieces ----------------------------------------------------------------------------------
@@ -281,7 +283,8 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
     label, base = controllers.labels[0], controllers.gains[0]
     if controllers.column:
         label = f"{label} ({controllers.column})"
-    options, rotor_limits = apply_limits(parse_options(table), parse_limits(table))
+    limits = parse_limits(table)
+    options, rotor_limits = apply_limits(parse_options(table), limits)
     spec = parse_parameters(table["parameters"], base, label)
 
     loss = check_keys(table.get("loss", {}), LOSS_KEYS, "loss", moved=MOVED_LOSS_KEYS)
@@ -377,6 +380,7 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         train_seeds=train, validation_seeds=validation, test_seeds=test, batch=batch, shuffle_seed=shuffle,
         optimizer=optimizer, gradient=mode, segment=segment, checkpoint_every=every, output_dir=Path(out_dir),
         report=rep, fingerprint=fingerprint, source=table, n_rollouts=n_rollouts,
+        divergence_position_error=limits.divergence_position_error,
     )
 
 

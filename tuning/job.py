@@ -67,9 +67,12 @@ class Problem:
         self.dt = jnp.asarray(cfg.dt, dtype=float)
         self.base = cfg.base_gains
         limited = cfg.rotor_limits is not None
+        away = cfg.divergence_position_error
         self.grad_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, gradient=cfg.gradient,
-                                         segment=cfg.segment, rotor_chain=limited and cfg.train_saturation)
-        self.eval_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, rotor_chain=limited)
+                                         segment=cfg.segment, rotor_chain=limited and cfg.train_saturation,
+                                         divergence_position_error=away)
+        self.eval_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, rotor_chain=limited,
+                                         divergence_position_error=away)
         self.value_and_grad = jax.jit(self._value_and_grad)
         self.evaluate = jax.jit(self._evaluate)
         self.evaluate_many = jax.jit(jax.vmap(self._evaluate))  # candidates (K, P) with seeds (K, S)

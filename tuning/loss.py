@@ -19,8 +19,8 @@ every metric of ``quadjax.metrics``, so the x MSE here is simulate's ``mse_x``. 
 seeds the per-rollout J_r are averaged, or, for risk-averse tuning, replaced by their CVaR: the
 mean of the worst ``ceil(cvar_fraction * S)`` seeds. Scenarios are summed with their weights.
 
-Divergence: a rollout whose state or command turns non-finite or that tilts past 90 degrees is
-frozen at its last valid state, its accumulators too (``quadjax.rollout``). The freezing uses
+Divergence: a rollout whose state or command turns non-finite, that tilts past 90 degrees or
+whose position error exceeds the fly-away bound (``[limits] divergence_position_error``) is frozen at its last valid state, its accumulators too (``quadjax.rollout``). The freezing uses
 ``jnp.where``; forward mode selects the tangent of the kept branch, and reverse mode runs with
 ``SimulationOptions.reverse_mode``, which zeroes the non-finite cotangents of discarded steps
 (``quadjax.rollout.finite_cotangent``). The divergence penalty is piecewise constant in the gains
@@ -40,7 +40,7 @@ from quadjax import simulate
 from quadjax.closed_loop import Scenario
 from quadjax.control import Gains
 from quadjax.metrics import Accumulator, MetricWindows, _in_window
-from quadjax.rollout import SimulationOptions
+from quadjax.rollout import DIVERGENCE_POSITION_ERROR, SimulationOptions
 from quadjax.tree import broadcast
 
 GRADIENT_MODES = ("forward", "reverse")
@@ -236,7 +236,8 @@ def batch_loss(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario
 
 
 def loss_options(n_steps: int, controller, terms: LossTerms, *, rotor_chain: bool, gradient: str = "forward",
-                 segment: int = 0, save_every: int = 0, integrator: str = "rk4") -> SimulationOptions:
+                 segment: int = 0, save_every: int = 0, integrator: str = "rk4",
+                 divergence_position_error: float = DIVERGENCE_POSITION_ERROR) -> SimulationOptions:
     """``SimulationOptions`` of a tuning rollout: the loss's metric set, the rotor chain compiled in
     where the vehicle's rotor limits must act, reverse mode prepared when the gradient asks for it."""
     from quadjax.effects import EffectOptions
@@ -245,4 +246,5 @@ def loss_options(n_steps: int, controller, terms: LossTerms, *, rotor_chain: boo
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}, got {gradient!r}")
     return SimulationOptions(n_steps=n_steps, save_every=save_every, integrator=integrator, controller=controller,
                              effects=EffectOptions(rotors=rotor_chain), metrics=terms,
-                             reverse_mode=gradient == "reverse", segment=segment)
+                             reverse_mode=gradient == "reverse", segment=segment,
+                             divergence_position_error=divergence_position_error)

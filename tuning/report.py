@@ -90,7 +90,8 @@ def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptio
             w = (min(w[0], horizon - dt), min(w[1], horizon))
             windows.append(w)
         terms = dataclasses.replace(cfg.terms, rotor_speed_bounds=rotor_limits)
-        options_r = loss_options(n_steps, options, terms, rotor_chain=rotor_limits is not None, save_every=every)
+        options_r = loss_options(n_steps, options, terms, rotor_chain=rotor_limits is not None, save_every=every,
+                                 divergence_position_error=cfg.divergence_position_error)
         per = jax.jit(flat_rollouts, static_argnames=("options",))(
             stack([pick(l, s) for l, s, _ in items]), stack([specs[s].scenario for _, s, _ in items]),
             LossWindows(jnp.asarray(windows, dtype=float), jnp.asarray(windows, dtype=float)),

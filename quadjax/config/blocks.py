@@ -9,7 +9,8 @@ The kinds are ``simulate``, ``sweep``, ``study`` (``quadjax montecarlo``) and ``
                    (simulate: one seed; tune: [seeds] train / validation / test, each a seed set)
     [integration]  dt, horizon, save_every (simulate)
     [options]      k_estimate, attitude_derivatives, filter_frequency, filter_damping
-    [limits]       rotor_speed_min, rotor_speed_max (rad/s; either one turns rotor limits on), tilt_deg
+    [limits]       rotor_speed_min, rotor_speed_max (rad/s; either one turns rotor limits on), tilt_deg,
+                   divergence_position_error (m: a rollout farther from its reference counts as diverged)
     [metrics]      mse_window, max_error_window, step_window, steady_state_window, step_axis
     [output]       dir
     [memory]       budget_mb (sweep, study), max_rollouts (sweep, study, tune)
@@ -211,18 +212,24 @@ def parse_options(top: dict) -> dict:
     }
 
 
+LIMIT_KEYS = ("rotor_speed_min", "rotor_speed_max", "tilt_deg", "divergence_position_error")
+
+
 @dataclasses.dataclass(frozen=True)
 class Limits:
-    """Physical limits: the rotors' speed range and the bound on the commanded tilt."""
+    """Physical limits: the rotors' speed range, the bound on the commanded tilt, and the fly-away
+    bound (``SimulationOptions.divergence_position_error``)."""
 
     rotor_speed: tuple | None  # (min, max) rad/s; None: the paper's rotors, without limits
     tilt: float  # rad, bound on the commanded roll and pitch
+    divergence_position_error: float = DEFAULTS["limits.divergence_position_error"]  # m
 
 
 def parse_limits(top: dict) -> Limits:
-    """``[limits]``: rotor_speed_min, rotor_speed_max (either turns the rotor limits on), tilt_deg."""
+    """``[limits]``: rotor_speed_min, rotor_speed_max (either turns the rotor limits on), tilt_deg,
+    divergence_position_error."""
     where = "limits"
-    table = check_keys(top.get(where, {}), ("rotor_speed_min", "rotor_speed_max", "tilt_deg"), where,
+    table = check_keys(top.get(where, {}), LIMIT_KEYS, where,
                        moved={"tilt_limit_deg": "use limits.tilt_deg", "rotor_limits": _MOVED_OPTIONS["rotor_limits"]})
     speeds = None
     if "rotor_speed_min" in table or "rotor_speed_max" in table:
@@ -234,7 +241,8 @@ def parse_limits(top: dict) -> Limits:
     tilt = read_number(table, "tilt_deg", where, DEFAULTS["limits.tilt_deg"], positive=True)
     if tilt > 90.0:
         raise ConfigError(f"{where}.tilt_deg must be in (0, 90] deg, got {show(table['tilt_deg'])}")
-    return Limits(speeds, math.radians(tilt))
+    away = read_number(table, "divergence_position_error", where, DEFAULTS["limits.divergence_position_error"], positive=True)
+    return Limits(speeds, math.radians(tilt), away)
 
 
 def apply_limits(options: dict, limits: Limits) -> tuple[ControllerOptions, tuple | None]:

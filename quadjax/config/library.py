@@ -53,6 +53,7 @@ DEFAULTS = {
     "limits.tilt_deg": 90.0,  # deg: no bound beyond asin's range
     "limits.rotor_speed_min": 0.0,  # rad/s
     "limits.rotor_speed_max": 3000.0,  # rad/s
+    "limits.divergence_position_error": 10.0,  # m, the fly-away bound (quadjax.rollout.DIVERGENCE_POSITION_ERROR)
     "memory.max_rollouts": 10_000_000,  # refuse a larger job unless raised (memory.max_rollouts or --max-rollouts)
 }
 

@@ -41,7 +41,8 @@ def parse_simulate(table: dict, base_dir: Path = Path(".")) -> Experiment:
     check_scenario_holds([spec], integ.dt)
     windows, step_axis = parse_metrics(table, spec.metrics, integ.horizon, dt=integ.dt)
     out_dir = parse_output(table, "out/simulate")
-    controller, rotor_speed = apply_limits(parse_options(table), parse_limits(table))
+    limits = parse_limits(table)
+    controller, rotor_speed = apply_limits(parse_options(table), limits)
     return Experiment(
         label=controllers.labels[0],
         gains=controllers.gains[0],
@@ -49,7 +50,8 @@ def parse_simulate(table: dict, base_dir: Path = Path(".")) -> Experiment:
         seed=seed,
         timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
         options=SimulationOptions(n_steps=integ.n_steps, save_every=integ.save_every, step_axis=step_axis, controller=controller,
-                                  effects=EffectOptions(rotors=rotor_speed is not None)),
+                                  effects=EffectOptions(rotors=rotor_speed is not None),
+                                  divergence_position_error=limits.divergence_position_error),
         output_dir=out_dir,
         vehicle=vehicle_with_limits(rotor_speed),
     )

@@ -25,6 +25,7 @@ from quadjax.disturbances import AXES
 from quadjax.effects import EffectOptions
 from quadjax.metrics import METRIC_NAMES
 from quadjax.simulate import SimulationOptions, make_timing
+from quadjax.rollout import DIVERGENCE_POSITION_ERROR
 from quadjax.montecarlo.sampling import DISTRIBUTIONS, UNCERTAIN, Random, _is_number, read_random, Spread, _check_spread
 
 
@@ -122,11 +123,13 @@ class Study:
     ecdf_metrics: tuple
     identity: dict
     output_dir: Path = Path("out/montecarlo")  # output.dir; the command's --out overrides it
+    divergence_position_error: float = DIVERGENCE_POSITION_ERROR  # m, limits.divergence_position_error (the fly-away bound)
 
     @property
     def options(self) -> SimulationOptions:
         return SimulationOptions(n_steps=self.n_steps, save_every=self.save_every, step_axis=self.step_axis,
-                                 controller=self.controller_options, effects=self.effect_options)
+                                 controller=self.controller_options, effects=self.effect_options,
+                                 divergence_position_error=self.divergence_position_error)
 
     @property
     def shape(self) -> tuple:
@@ -315,7 +318,8 @@ def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | Non
     dt, horizon, n_steps = integ.dt, integ.horizon, integ.n_steps
     check_scenario_holds([spec], dt)
     windows, step_axis = parse_metrics(table, spec.metrics, horizon, dt=dt)
-    controller_options, rotor_speed = apply_limits(parse_options(table), parse_limits(table))
+    limits = parse_limits(table)
+    controller_options, rotor_speed = apply_limits(parse_options(table), limits)
 
     spreads, initial = _parse_uncertainty(table.get("uncertainty", {}))
     parts = _parse_parts(table.get("disturbance", []))
@@ -373,6 +377,7 @@ def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | Non
         failure=failure, intensity=intensity, levels=levels, timing=make_timing(dt, **windows, horizon=horizon),
         n_steps=n_steps, save_every=save_every, step_axis=step_axis, controller_options=controller_options,
         effect_options=effect_options, memory_budget_mb=budget, ecdf_metrics=tuple(ecdf), output_dir=output_dir,
+        divergence_position_error=limits.divergence_position_error,
         identity={"config": {k: v for k, v in table.items() if k not in NOT_HASHED}, "quadjax": __version__, "job": "montecarlo",
                   "save_every": save_every,  # from plots.envelope_points: it changes the stored trajectories
                   # what the names stand for, so that an edited preset or scenario file makes a different job
