@@ -76,8 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Parse ``argv`` and run the subcommand; a user-facing error is one line on stderr and an exit status
-    (2: config, 74: filesystem, 130: interrupted; ``quadjax.errors``)."""
+    (2: config, 74: filesystem, 130: interrupted; ``quadjax.errors``). Every CPU core is made a JAX
+    device first (``quadjax.devices.use_all_cores``), so the jobs use the whole machine."""
     args = build_parser().parse_args(argv)
+    # Every core as a device before JAX starts: the jobs split their batches over them (quadjax.devices).
+    # A choice already made (XLA_FLAGS, JAX_NUM_CPU_DEVICES) or a JAX already started is kept.
+    from quadjax.devices import use_all_cores
+
+    use_all_cores()
     return run_reporting_errors("quadjax", lambda: args.run(args))
 
 

@@ -24,6 +24,8 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from quadjax import effects as fx
 from quadjax import rollout as ro
@@ -41,6 +43,14 @@ from quadjax.tree import broadcast
 # batches pay the fixed cost of each loop launch (see benchmarks/README.md). Larger batches run
 # as a sequence of such chunks.
 CHUNK = 1024
+# An accelerator runs one step of the whole batch as a few hundred kernels and needs large
+# batches to fill itself: there a chunk is this many rollouts per device (about 1.5 kB each).
+ACCELERATOR_CHUNK = 1 << 20
+
+
+def _chunk_limit() -> int:
+    """Rollouts per device in one time loop: ``CHUNK`` on CPU, ``ACCELERATOR_CHUNK`` elsewhere."""
+    return CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
 
 
 def _split(tree):
@@ -72,30 +82,64 @@ def _columnwise(f, shared: int = 0, result=_split):
     return over_batch
 
 
+def _batch_devices():
+    """The local devices a batch is split over: all of them in a single-process run, else none
+    (under JAX's multi-process runtime ``engine`` places each process's chunk itself)."""
+    devices = jax.local_devices()
+    return devices if len(devices) > 1 and jax.process_count() == 1 else None
+
+
+def _along(devices, axis: int):
+    """Constrain every leaf of a tree to be split over ``devices`` along ``axis``."""
+    mesh = Mesh(np.array(devices), ("batch",))
+
+    def constrain(x):
+        spec = PartitionSpec(*([None] * axis), "batch")
+        return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+    return lambda tree: jax.tree_util.tree_map(constrain, tree)
+
+
 def run(p: ro.Params, dt, options: SimulationOptions):
     """N rollouts, every leaf of ``p`` with leading axis N: (metrics dict of (N,) arrays,
     trajectory with leading axes (N, n_steps // save_every) or None).
 
-    N above ``CHUNK`` runs as C equal chunks (``lax.map``) of a multiple of 8 rollouts, padded
-    with copies of the last rollout (dropped from the results). Chunk c holds rollouts c, c + C,
-    c + 2 C, ..., so a batch sharded over devices along N stays sharded along every chunk.
+    With D > 1 local devices (``quadjax.use_all_cores``) the batch is split over them, each
+    device running its share of every step; nothing crosses devices inside the time loop. N
+    above ``CHUNK`` rollouts per device (on CPU; ``ACCELERATOR_CHUNK`` on a GPU) runs as C equal chunks (``lax.map``) of a multiple of
+    8 D rollouts, padded with copies of the last rollout (dropped from the results). Chunk c
+    holds rollouts c, c + C, c + 2 C, ..., so a batch sharded over devices along N stays
+    sharded along every chunk.
     """
     n = jax.tree_util.tree_leaves(p)[0].shape[0]
-    if n <= CHUNK:
+    devices = _batch_devices()
+    d = len(devices) if devices else 1
+    limit = _chunk_limit()
+    if d == 1 and n <= limit:
         return _chunk(p, dt, options)
-    count = -(-n // CHUNK)
-    size = -(-n // (8 * count)) * 8
+    count = -(-n // (limit * d))
+    size = -(-n // (8 * d * count)) * 8 * d if count > 1 else -(-n // d) * d
     padded = count * size
 
-    def to_chunks(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], padded - n, axis=0)]) if padded > n else x
-        return jnp.swapaxes(jnp.reshape(x, (size, count) + x.shape[1:]), 0, 1)
+    pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], padded - n, axis=0)]) if padded > n else x
+    to_chunks = lambda x: jnp.swapaxes(jnp.reshape(x, (size, count) + x.shape[1:]), 0, 1)
 
     def from_chunks(x):
         return jnp.reshape(jnp.swapaxes(x, 0, 1), (padded,) + x.shape[2:])[:n]
 
-    metrics, saved = jax.lax.map(lambda q: _chunk(q, dt, options), jax.tree_util.tree_map(to_chunks, p))
-    return jax.tree_util.tree_map(from_chunks, metrics), (None if saved is None else jax.tree_util.tree_map(from_chunks, saved))
+    p = jax.tree_util.tree_map(pad, p)
+    if devices:  # split in contiguous blocks: each device's rollouts stay on it through the reshape
+        p = _along(devices, 0)(p)
+    chunks = jax.tree_util.tree_map(to_chunks, p)
+    if devices:
+        chunks = _along(devices, 1)(chunks)
+    if count == 1:
+        metrics, saved = _chunk(jax.tree_util.tree_map(lambda x: x[0], chunks), dt, options)
+        unchunk = lambda x: x[:n]
+    else:
+        metrics, saved = jax.lax.map(lambda q: _chunk(q, dt, options), chunks)
+        unchunk = from_chunks
+    return jax.tree_util.tree_map(unchunk, metrics), (None if saved is None else jax.tree_util.tree_map(unchunk, saved))
 
 
 def _chunk(p: ro.Params, dt, options: SimulationOptions):

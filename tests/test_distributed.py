@@ -81,7 +81,9 @@ def setup(tmp_path_factory):
     config = tmp / "sweep.toml"
     config.write_text(CONFIG)
     env = {k: v for k, v in os.environ.items() if not k.startswith("JAX_") and k != "XLA_FLAGS"}
-    env.update(JAX_COMPILATION_CACHE_DIR=str(tmp / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    # One device unless a test asks for more (the CLI's default, one device per core, would pick 2 here).
+    env.update(JAX_COMPILATION_CACHE_DIR=str(tmp / "jax_cache"), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               XLA_FLAGS="--xla_force_host_platform_device_count=1")
     reference = tmp / "reference"
     code, out, err = communicate(sweep_process([config, "--out", reference], env))
     assert code == 0, err[-3000:]

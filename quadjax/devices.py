@@ -1,0 +1,66 @@
+"""Every CPU core as a JAX device: the one call that lets a batch use the whole machine.
+
+XLA:CPU runs one program's loops on one device. quadjax's step is a few hundred small fused
+loops over the batch, and XLA's thread pool cannot split those between cores profitably (with
+one device its pool spends more CPU time handing loops between threads than running them;
+benchmarks/README.md). Exposing each core as a device and sharding the batch across them
+(``simulate.run`` and ``engine`` both do, over ``jax.local_devices()``) lets each core run its
+own half of every loop, with no communication inside the time loop.
+
+The ``quadjax`` command calls ``use_all_cores()`` before anything runs. From Python, call it
+right after ``import quadjax``, before the first JAX computation::
+
+    import quadjax
+    quadjax.use_all_cores()   # e.g. 2 devices on a 2-core machine
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+
+def cpu_cores() -> int:
+    """The CPU cores this process may run on (its affinity mask where the OS has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def _chosen_elsewhere() -> bool:
+    """True when the user has already chosen the CPU device count (XLA flag, env var or config)."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    return ("xla_force_host_platform_device_count" in flags or "JAX_NUM_CPU_DEVICES" in os.environ
+            or jax.config.jax_num_cpu_devices >= 0)
+
+
+def use_all_cores(count: int | None = None) -> int | None:
+    """Expose ``count`` CPU devices (default: one per core) to JAX; returns the count, or None
+    when a choice the user made already is kept.
+
+    Must run before the first JAX computation (JAX fixes its devices then); later it raises
+    RuntimeError, unless the count asked for is already the one in effect (it never starts JAX
+    itself, so ``jax.distributed.initialize`` may still follow). Without ``count`` a
+    choice the user made already (``--xla_force_host_platform_device_count`` in XLA_FLAGS, the
+    JAX_NUM_CPU_DEVICES environment variable, or ``jax_num_cpu_devices``) is kept, and so are
+    the devices of a JAX that has already started. Results do not
+    depend on the count: each rollout's arithmetic is the same on any device.
+    """
+    from jax._src import xla_bridge
+
+    if count is None:
+        if _chosen_elsewhere() or xla_bridge.backends_are_initialized():
+            return None
+        count = cpu_cores()
+    if not (isinstance(count, int) and count >= 1):
+        raise ValueError(f"count must be a positive integer, got {count!r}")
+    if xla_bridge.backends_are_initialized():
+        have = len(jax.devices("cpu"))
+        if have != count:
+            raise RuntimeError(f"JAX has already started with {have} CPU device(s); call quadjax.use_all_cores() "
+                               "before the first JAX computation (right after import quadjax)")
+        return have
+    jax.config.update("jax_num_cpu_devices", count)
+    return count
