@@ -1,7 +1,7 @@
-"""``python -m quadjax ...``: the same as the ``quadjax`` command (``quadjax.cli``)."""
+"""``python -m quadjax ...``: the ``quadjax`` command (``quadjax.cli.command``)."""
 
 import sys
 
-from quadjax.cli import main
+from quadjax.cli import command
 
-sys.exit(main())
+sys.exit(command())

@@ -76,16 +76,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     """Parse ``argv`` and run the subcommand; a user-facing error is one line on stderr and an exit status
-    (2: config, 74: filesystem, 130: interrupted; ``quadjax.errors``). Every CPU core is made a JAX
-    device first (``quadjax.devices.use_all_cores``), so the jobs use the whole machine."""
+    (2: config, 74: filesystem, 130: interrupted; ``quadjax.errors``). Runs on the devices JAX has
+    (``command`` is the ``quadjax`` program, which first makes every core a device)."""
     args = build_parser().parse_args(argv)
-    # Every core as a device before JAX starts: the jobs split their batches over them (quadjax.devices).
-    # A choice already made (XLA_FLAGS, JAX_NUM_CPU_DEVICES) or a JAX already started is kept.
-    from quadjax.devices import use_all_cores
-
-    use_all_cores()
     return run_reporting_errors("quadjax", lambda: args.run(args))
 
 
+def command(argv=None) -> int:
+    """The ``quadjax`` program (console script and ``python -m quadjax``): ``main`` in a process of its own.
+
+    Before JAX starts it makes every CPU core a JAX device (``quadjax.devices.use_all_cores``; the
+    jobs split their batches over them) and keeps compiled programs on disk
+    (``use_compilation_cache``: a rerun of the same job shape loads its program instead of
+    compiling it). A choice already made (XLA_FLAGS or JAX_NUM_CPU_DEVICES,
+    JAX_COMPILATION_CACHE_DIR) is kept. ``main`` alone, called from Python, changes neither.
+    """
+    from quadjax.devices import use_all_cores, use_compilation_cache
+
+    use_all_cores()
+    use_compilation_cache()
+    return main(argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command())

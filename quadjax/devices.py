@@ -7,7 +7,8 @@ benchmarks/README.md). Exposing each core as a device and sharding the batch acr
 (``simulate.run`` and ``engine`` both do, over ``jax.local_devices()``) lets each core run its
 own half of every loop, with no communication inside the time loop.
 
-The ``quadjax`` command calls ``use_all_cores()`` before anything runs. From Python, call it
+The ``quadjax`` command calls ``use_all_cores()`` before anything runs, and
+``use_compilation_cache()`` so that a job's program compiles once per machine, not once per run. From Python, call it
 right after ``import quadjax``, before the first JAX computation::
 
     import quadjax
@@ -17,6 +18,7 @@ right after ``import quadjax``, before the first JAX computation::
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import jax
 
@@ -64,3 +66,35 @@ def use_all_cores(count: int | None = None) -> int | None:
         return have
     jax.config.update("jax_num_cpu_devices", count)
     return count
+
+
+# Compiled programs kept on disk at most this size, the least recently used evicted first.
+CACHE_MAX_BYTES = 1 << 30
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/quadjax/xla`` (``~/.cache/quadjax/xla`` without it)."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "quadjax" / "xla"
+
+
+def use_compilation_cache(path: str | os.PathLike | None = None) -> Path | None:
+    """Keep compiled programs on disk (JAX's persistent compilation cache, at most
+    ``CACHE_MAX_BYTES`` where the ``filelock`` package is installed, unbounded otherwise), so that a later run of a job of the same shape loads its program instead
+    of compiling it again (about 10 s for the default closed loop on 2 CPU cores; a few tenths of
+    a second from the cache). Returns the folder, or None when one was already chosen
+    (``JAX_COMPILATION_CACHE_DIR`` or ``jax_compilation_cache_dir``), which is kept.
+
+    The cache is keyed by the program, the JAX and XLA versions, the flags and the devices, so a
+    stale entry is never loaded. The ``quadjax`` command calls this with the default folder.
+    """
+    if path is None and ("JAX_COMPILATION_CACHE_DIR" in os.environ or jax.config.jax_compilation_cache_dir):
+        return None
+    folder = Path(path) if path is not None else default_cache_dir()
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    try:  # JAX bounds the cache only with filelock installed (without it, it refuses to read the cache)
+        import filelock  # noqa: F401
+    except ImportError:
+        return folder
+    jax.config.update("jax_compilation_cache_max_size", CACHE_MAX_BYTES)
+    return folder

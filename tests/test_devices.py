@@ -87,3 +87,25 @@ def test_simulate_splits_a_batch_over_two_devices_bit_for_bit():
     for name in one:
         np.testing.assert_array_equal(np.asarray(two[name]), np.asarray(one[name]), err_msg=name)
     assert len(set(one["mse_x"])) == 5
+
+
+CACHE = """
+    import json, jax, quadjax.devices as d
+    folder = d.use_compilation_cache()
+    print(json.dumps({"folder": None if folder is None else str(folder), "config": jax.config.jax_compilation_cache_dir,
+                      "max": jax.config.jax_compilation_cache_max_size}))
+"""
+
+
+def test_compilation_cache_defaults_to_the_user_cache_folder(tmp_path):
+    expected = str(tmp_path / "quadjax" / "xla")
+    from quadjax.devices import CACHE_MAX_BYTES
+
+    try:
+        import filelock  # noqa: F401
+        bound = CACHE_MAX_BYTES
+    except ImportError:
+        bound = jax.config.jax_compilation_cache_max_size  # JAX's default (unbounded): it needs filelock to bound it
+    assert python(CACHE, XDG_CACHE_HOME=str(tmp_path)) == {"folder": expected, "config": expected, "max": bound}
+    chosen = str(tmp_path / "mine")
+    assert python(CACHE, XDG_CACHE_HOME=str(tmp_path), JAX_COMPILATION_CACHE_DIR=chosen)["folder"] is None
