@@ -1,16 +1,17 @@
 """Closed-loop RK4 throughput of ``quadjax.simulate_flat``: rollout-steps per second, hover IAIBSMC, float32.
 
-Workload (issue 3, item 7): N rollouts of the paper's hover from the origin to (1, 0, 0) with
-the IAIBSMC hover gains (Table II) under the base disturbance of hover_d1 (eq. 39/40),
-dt = 1e-3 s, RK4, command filter, measured K, all metrics accumulated in the scan carry, no
+Workload (issue 9): N rollouts of the paper's hover from the origin to (1, 0, 0) with
+the IAIBSMC hover gains (Table II) under hover_d6 (``--scenario``; d6 = pulse + step + sine +
+held noise on x over the base of eq. 39, eq. 45; issue 3 measured hover_d1), dt = 1e-3 s, RK4, command filter, measured K, all metrics accumulated in the scan carry, no
 trajectory stored. A rollout-step is one RK4 step of one rollout.
 
 Every measurement runs in a fresh worker process (so each reports its own compile time and
 peak RSS, and the XLA flags of the 2-device runs can be set before JAX starts):
 
 - ``devices=1``: one process, one XLA CPU device.
-- ``devices=2``: one process with ``--xla_force_host_platform_device_count=2``, the batch
-  sharded over both devices (``NamedSharding`` on a 1-D mesh).
+- ``devices=2``: one process with ``--xla_force_host_platform_device_count=2`` (what
+  ``quadjax.use_all_cores()`` and the ``quadjax`` command give on 2 cores), the batch sharded
+  over both devices (``NamedSharding`` on a 1-D mesh, as ``simulate.run`` does by itself).
 - ``processes=2``: two single-device processes started together, N/2 rollouts each; the
   figure is N * steps / (the later of the two to finish).
 
@@ -51,6 +52,16 @@ HERE = Path(__file__).resolve().parent
 DT = 1e-3
 
 
+def cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
     """Runs in a child process whose environment (XLA_FLAGS, PJRT_NPROC) the parent has set."""
     import resource
@@ -75,7 +86,7 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
     horizon = n_steps * DT
     args = (
         batch(load_preset("IAIBSMC", "hover")),
-        batch(load_scenario("hover_d1").scenario),
+        batch(load_scenario(os.environ.get("BENCH_SCENARIO", "hover_d6")).scenario),
         jax.device_put(jnp.arange(n), along_batch),
         jax.device_put(q.PAPER_VEHICLE, replicated),
         jax.device_put(q.PAPER_VEHICLE, replicated),
@@ -197,6 +208,7 @@ def table(rows) -> str:
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="1000,10000", help="comma-separated N")
+    parser.add_argument("--scenario", default="hover_d6", help="scenario of configs/scenarios (default hover_d6)")
     parser.add_argument("--horizon", type=float, default=1.0, help="simulated seconds per rollout (dt = 1e-3 s)")
     parser.add_argument("--long-horizon", type=float, default=4.0, help="second horizon of the memory check, s")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per worker (best is reported)")
@@ -212,9 +224,10 @@ def main(argv=None):
         print(json.dumps(worker(*args.worker)))
         return
 
+    os.environ["BENCH_SCENARIO"] = args.scenario  # the workers inherit it
     sizes = [int(s) for s in args.sizes.split(",")]
     n_steps = int(round(args.horizon / DT))
-    print(f"hover IAIBSMC float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
+    print(f"hover IAIBSMC, {args.scenario}, float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
     rows = []
     for n in sizes:
         rows.append(run_config("1 device", n, n_steps, 1, 1, args, "1"))
@@ -239,8 +252,9 @@ def main(argv=None):
     report = [
         f"# Throughput, {datetime.date.today()}",
         "",
-        f"Machine: {platform.platform()}, {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs; "
-        f"Python {platform.python_version()}, jax {jax.__version__}. "
+        f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; "
+        f"Python {platform.python_version()}, jax {jax.__version__}, NumPy {__import__('numpy').__version__}. "
+        f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics. "
         f"Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
         "",
         table(rows),
