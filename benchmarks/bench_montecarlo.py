@@ -21,10 +21,13 @@ import tempfile
 import time
 from pathlib import Path
 
+import jax
+
 REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 
 from quadjax import montecarlo as mc  # noqa: E402
+from quadjax import use_all_cores  # noqa: E402
 from quadjax.config import load_toml  # noqa: E402
 from quadjax.engine import run_job  # noqa: E402
 
@@ -38,6 +41,7 @@ def main() -> None:
     parser.add_argument("--no-effects", action="store_true", help="drop wind, sensors and the rotor chain (the paper's model)")
     parser.add_argument("--no-envelope", action="store_true", help="keep no error signal (no trajectory in the scan)")
     args = parser.parse_args()
+    use_all_cores()  # as the quadjax command does: one device per core (XLA_FLAGS or JAX_NUM_CPU_DEVICES override)
 
     table = load_toml(REPO / "configs" / "studies" / "hover_d6_distribution.toml")
     table.update(controller={"preset": [args.controller]}, integration={"horizon": args.horizon})
@@ -57,7 +61,7 @@ def main() -> None:
     job = mc.build_job(study)
     steps = study.n_rollouts * study.n_steps
     print(f"{study.n_rollouts} trials x {study.n_steps} steps; effects {study.effect_options}; save_every {study.save_every}; "
-          f"JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}, {os.cpu_count()} CPUs")
+          f"JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS', '')!r}, {os.cpu_count()} CPUs, {len(jax.devices())} device(s)")
     times = []
     for run in range(2):
         folder = Path(tempfile.mkdtemp(prefix="bench_mc_"))
