@@ -303,7 +303,8 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
     integ = parse_integration(table, "sweep", max(s.horizon for s in specs))
     check_scenario_holds(specs, integ.dt)
     windows, step_axis = parse_metrics(table, specs[0].metrics, integ.horizon)
-    controller_options, rotor_speed = apply_limits(parse_options(table), parse_limits(table))
+    limits = parse_limits(table)
+    controller_options, rotor_speed = apply_limits(parse_options(table), limits)
     objective = check_keys(table.get("objective", {}), ("metric", "statistic"), "objective")
     objective_metric = read_choice(objective, "metric", "objective", tuple(keep), keep[0])
     objective_stat = read_choice(objective, "statistic", "objective", STATISTICS, "mean")
@@ -318,7 +319,8 @@ def parse_sweep(table: dict, max_rollouts: int | None = None, name: str = "sweep
         varied=varied, samples=samples, method=method,
         timing=make_timing(integ.dt, **windows, horizon=integ.horizon),
         options=SimulationOptions(n_steps=integ.n_steps, step_axis=step_axis, controller=controller_options,
-                                  effects=EffectOptions(rotors=rotor_speed is not None)),
+                                  effects=EffectOptions(rotors=rotor_speed is not None),
+                                  divergence_position_error=limits.divergence_position_error),
         vehicle=vehicle_with_limits(rotor_speed),
         memory_budget_mb=memory.budget_mb, objective=(objective_metric, objective_stat), heatmap=tuple(heatmap),
         identity={"config": {k: v for k, v in table.items() if k not in ("memory", "output")}, "quadjax": __version__,
