@@ -166,7 +166,12 @@ def save_checkpoint(path: Path, cfg: TuningConfig, state: State) -> None:
         "history": state.history, "skipped": state.skipped, "elapsed": state.elapsed, "stopped_early": state.stopped_early,
         "rng": {"shuffle_seed": cfg.shuffle_seed, "next_step": state.step}, "n_opt_leaves": len(leaves),
     }
-    arrays = {"u": np.asarray(state.u), "best_u": np.asarray(state.best_u), "meta": np.asarray(json.dumps(meta))}
+    write_npz(path, meta, {"u": np.asarray(state.u), "best_u": np.asarray(state.best_u)}, leaves)
+
+
+def write_npz(path: Path, meta: dict, arrays: dict, leaves=()) -> None:
+    """A checkpoint: ``arrays``, the optimiser-state ``leaves`` as opt_0, opt_1, ... and ``meta`` as JSON, written atomically."""
+    arrays = {**arrays, "meta": np.asarray(json.dumps(meta, default=float))}
     arrays.update({f"opt_{i}": np.asarray(leaf) for i, leaf in enumerate(leaves)})
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
@@ -245,13 +250,20 @@ def run(
 
     on_step(state) is called after every step, after any checkpoint (tests use it to interrupt).
     """
+    return guarded(cfg, out_dir, resume, lambda out: _run(cfg, out, resume=resume, log=log, on_step=on_step, problem=problem,
+                                                          report=report))
+
+
+def guarded(cfg: TuningConfig, out_dir, resume: bool, body: Callable):
+    """``body(out)`` for every method: a fresh run refuses an existing checkpoint, the output folder is
+    checked before anything compiles, and a failed write says how to resume."""
     out = Path(out_dir) if out_dir is not None else cfg.output_dir
     ckpt = out / CHECKPOINT
     if ckpt.exists() and not resume:
         raise ConfigError(f"{ckpt} exists: pass --resume to continue that job, or choose another --out")
     check_output_folder(out)  # creatable and writable, before anything compiles
     try:
-        return _run(cfg, out, resume=resume, log=log, on_step=on_step, problem=problem, report=report)
+        return body(out)
     except FilesystemError as exc:  # the last checkpoint stays: a resume continues from it
         raise exc.with_hint(f"the last checkpoint is kept in {out}; free space, then run the same command with --resume") from None
 
@@ -371,7 +383,16 @@ def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None 
         log(*args)
         sys.stdout.flush()  # progress of a long job shows up at once in a log file too
 
-    flushed(f"tune: at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
-            f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps)")
+    method = cfg.optimizer.method
+    flushed(f"tune: method {method}, at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
+            f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps"
+            + (f", population {cfg.optimizer.population})" if method != "gradient" else ")"))
+    if method == "population":
+        from tuning.population import run_population
 
+        return run_population(cfg, out_dir, resume=resume, report=report, log=flushed)
+    if method in ("sobol", "cmaes"):
+        from tuning.search import run_search
+
+        return run_search(cfg, out_dir, resume=resume, report=report, log=flushed)
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)

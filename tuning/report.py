@@ -113,11 +113,21 @@ def _mean_ok(values, diverged) -> float:
     return float(np.mean(values[ok])) if ok.any() else math.nan
 
 
+def _p95_ok(values, diverged) -> float:
+    ok = ~np.asarray(diverged, bool)
+    return float(np.percentile(values[ok], 95)) if ok.any() else math.nan
+
+
 def summarise(entry: dict) -> dict:
+    from tuning.population import wilson_upper
+
     d = entry["diverged"]
     return {
         "seeds": int(len(d)),
         "diverged_fraction": float(np.mean(d)),
+        "diverged": int(np.sum(d)),
+        "diverged_upper95": float(wilson_upper(int(np.sum(d)), len(d))),  # Wilson score bound of the divergence rate
+        "mse_x_p95": _p95_ok(entry["mse"][:, 0], d),
         "mse_x": _mean_ok(entry["mse"][:, 0], d),
         "mse_y": _mean_ok(entry["mse"][:, 1], d),
         "mse_z": _mean_ok(entry["mse"][:, 2], d),
@@ -175,7 +185,8 @@ def loss_figure(cfg: TuningConfig, history: list, path: Path) -> Path:
     return save_figure(figure, path)
 
 
-def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, random_search: dict | None = None) -> dict:
+def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, random_search: dict | None = None,
+                 selection: dict | None = None) -> dict:
     """Evaluate on held-out seeds and write report.md, heldout.csv, summary.json and the figures."""
     from quadjax import plots
 
@@ -262,16 +273,18 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
     }
     if random_search is not None:
         summary["random_search"] = {k: v for k, v in random_search.items() if k not in ("gains", "u")}
+    if selection is not None:
+        summary["selection"] = selection
     atomic_write_text(out / "summary.json", json.dumps(summary, indent=1, default=float))
 
-    text = markdown(cfg, result, rows, headline, figures, eval_seconds, random_search)
+    text = markdown(cfg, result, rows, headline, figures, eval_seconds, random_search, selection)
     atomic_write_text(out / "report.md", text)
     log(f"report: {out / 'report.md'} and {len(figures)} figures ({eval_seconds:.0f} s of evaluation)")
     return {"report": out / "report.md", "summary": out / "summary.json", "heldout": out / "heldout.csv",
             "figures": figures}
 
 
-def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=None) -> str:
+def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=None, selection=None) -> str:
     opts = cfg.controller_options
     lines = [f"# Tuning report: {cfg.name}", "", cfg.description, ""]
     limits = (f"rotor speeds in [{cfg.rotor_limits[0]:g}, {cfg.rotor_limits[1]:g}] rad/s" if cfg.rotor_limits
@@ -292,6 +305,11 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
         + ("; stopped early" if result.stopped_early else ""),
         f"- best validation loss {result.best_val:.4g} at step {result.best_step} (initial {result.initial_val:.4g}); "
         f"skipped steps (non-finite gradient): {result.skipped or 'none'}",
+        *([] if selection is None else [
+            f"- method {selection['method']}: {selection['rollouts_total']} rollouts "
+            f"({', '.join(f'{k} {v}' for k, v in selection['rollouts'].items())}) in {selection['seconds']:.0f} s; "
+            f"chosen among {len(selection['table'])} candidates on {selection['validation_rollouts']} validation rollouts: "
+            f"{selection['diverged']} diverged (95 % Wilson upper bound of the divergence rate {selection['wilson_upper']:.3f})"]),
         "", "![loss curves](loss_curves.png)", "",
         "## Tuned gains", "", "| gain | initial | tuned | bounds |", "|---|---:|---:|---|",
     ]
@@ -316,12 +334,12 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
               "MSE and max |error| of x over each scenario's MSE window (20-30 s), means over the non-diverged seeds. "
               "'limits': the job's rotor saturation and tilt limit; 'paper model': neither. Table II is the preset's hover "
               "column on hover scenarios, its tracking column on tracking ones.", "",
-              "| scenario | gains | model | seeds | diverged | MSE x | MSE y | MSE z | max err x | peak cmd rad/s | sat % | peak tilt deg |",
-              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+              "| scenario | gains | model | seeds | diverged (95 % upper) | MSE x | p95 MSE x | MSE y | MSE z | max err x | peak cmd rad/s | sat % | peak tilt deg |",
+              "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     order = {s: i for i, s in enumerate(cfg.report.scenarios)}
     for r in sorted(rows, key=lambda r: (order.get(r["scenario"], 99), r["gains"], r["model"])):
-        lines.append(f"| {r['scenario']} | {r['gains']} | {r['model']} | {r['seeds']} | {100 * r['diverged_fraction']:.0f} % | "
-                     f"{_fmt(r['mse_x'])} | {_fmt(r['mse_y'])} | {_fmt(r['mse_z'])} | {_fmt(r['max_error_x'])} | "
+        lines.append(f"| {r['scenario']} | {r['gains']} | {r['model']} | {r['seeds']} | {r['diverged']} ({100 * r['diverged_upper95']:.1f} %) | "
+                     f"{_fmt(r['mse_x'])} | {_fmt(r['mse_x_p95'])} | {_fmt(r['mse_y'])} | {_fmt(r['mse_z'])} | {_fmt(r['max_error_x'])} | "
                      f"{r['peak_command_speed']:.0f} | {100 * r['saturated_fraction']:.3g} | {_fmt(r['peak_tilt'])} |")
     lines += ["", f"Evaluation took {eval_seconds:.0f} s.", "", "## Figures", ""]
     for f in figures[1:]:
