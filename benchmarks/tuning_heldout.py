@@ -29,6 +29,7 @@ def main(argv=None) -> int:
     parser.add_argument("outs", nargs="+")
     parser.add_argument("--label", action="append", default=[])
     parser.add_argument("--seeds", type=int, default=256)
+    parser.add_argument("--no-table2", action="store_true", help="leave out the two Table II rows")
     args = parser.parse_args(argv)
 
     import numpy as np
@@ -42,12 +43,14 @@ def main(argv=None) -> int:
     seeds = list(cfg.test_seeds[:args.seeds])
     labels = args.label + [Path(o).name for o in args.outs[len(args.label):]]
     gains = {label: load_gains_file(Path(o) / "tuned_gains.toml", "tuned_gains.toml") for label, o in zip(labels, args.outs)}
-    table2 = {"Table II": reference_gains(cfg, scenario)}
+    table2 = {} if args.no_table2 else {"Table II": reference_gains(cfg, scenario)}
     limited = evaluate(cfg, {**table2, **gains}, [scenario], cfg.controller_options, lambda l, s: seeds,
                        rotor_limits=cfg.rotor_limits)
-    paper = evaluate(cfg, table2, [scenario], PAPER_MODEL, lambda l, s: seeds)
-    rows = [("Table II, no limits", summarise(paper[("Table II", scenario)]), None),
-            ("Table II, limits", summarise(limited[("Table II", scenario)]), None)]
+    rows = []
+    if table2:
+        paper = evaluate(cfg, table2, [scenario], PAPER_MODEL, lambda l, s: seeds)
+        rows = [("Table II, no limits", summarise(paper[("Table II", scenario)]), None),
+                ("Table II, limits", summarise(limited[("Table II", scenario)]), None)]
     for label, o in zip(labels, args.outs):
         info = None
         path = Path(o) / "selection.json"
