@@ -15,7 +15,9 @@ Tables (see ``configs/tuning/iaibsmc_hover_d6.toml`` for a commented example):
     [parameters.NAME]  one table per tuned gain family: axes, bounds, transform, init
     [loss]         scenario_weights, axis weights, penalty weights, cvar
     [seeds]        train, validation, test (each {first, count} or a list), batch, shuffle_seed
-    [optimizer]    name, learning_rate, schedule, clip_norm, steps, validate_every, patience
+    [optimizer]    method (gradient | population | sobol | cmaes), name, learning_rate, schedule, clip_norm,
+                   steps, validate_every, patience; population, halving_every, survivors, cull_seeds,
+                   screen, starts_files, sobol_seed, sigma (docs/tuning.md, "Methods")
     [gradient]     mode (forward | reverse), segment
     [checkpoint]   every
     [output]       dir
