@@ -274,7 +274,7 @@ def parse_optimizer(table: dict, where: str = "optimizer", base_dir: Path = Path
     cfg = OptimizerConfig(
         method=method,
         population=population,
-        halving_every=read_int(table, "halving_every", where, d.halving_every, minimum=0, maximum=steps, what="(optimizer.steps)"),
+        halving_every=read_int(table, "halving_every", where, d.halving_every, minimum=0, maximum=MAX_STEPS_OPTIMIZER),
         survivors=read_int(table, "survivors", where, min(d.survivors, population), minimum=1, maximum=population,
                            what="(optimizer.population)"),
         cull_seeds=read_int(table, "cull_seeds", where, d.cull_seeds, minimum=1, maximum=MAX_SEEDS),
