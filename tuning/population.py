@@ -52,21 +52,21 @@ from tuning.job import CHECKPOINT, Problem, Result, guarded, make_optimizer, mak
 from tuning.loss import flat_rollouts
 
 POPULATION_CHECKPOINT_VERSION = 1
-WILSON_Z = 1.959963984540054  # two-sided 95 %
+WILSON_Z = 1.959963984540054  # two-sided 95 % (quadjax.montecarlo.analysis.Z95)
 
 
 # --- statistics ------------------------------------------------------------------------------------
 
 
 def wilson_upper(failures, n, z: float = WILSON_Z):
-    """Upper end of the Wilson score interval (95 % by default) of a rate failures / n; 1 for n = 0."""
-    failures, n = np.asarray(failures, float), np.asarray(n, float)
+    """Upper end of the Wilson score interval (95 % by default) of a rate failures / n
+    (``quadjax.montecarlo.analysis.wilson_interval``); 1 for n = 0."""
+    from quadjax.montecarlo.analysis import wilson_interval
+
+    n = np.asarray(n, float)
     with np.errstate(invalid="ignore", divide="ignore"):
-        p = failures / n
-        centre = p + z * z / (2 * n)
-        spread = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-        upper = (centre + spread) / (1 + z * z / n)
-    return np.where(n > 0, np.minimum(upper, 1.0), 1.0)
+        high = wilson_interval(failures, np.maximum(n, 1.0), z)[1]
+    return np.where(n > 0, high, 1.0)
 
 
 # --- starts ----------------------------------------------------------------------------------------
