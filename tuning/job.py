@@ -246,12 +246,21 @@ def run(
     problem: Problem | None = None,
     report: bool | None = None,
 ) -> Result:
-    """Run (or, with ``resume``, continue) a tuning job; write checkpoint, history, gains and report.
+    """Run (or, with ``resume``, continue) a tuning job by its ``optimizer.method``; write checkpoint,
+    history, gains and report.
 
     on_step(state) is called after every step, after any checkpoint (tests use it to interrupt).
     """
-    return guarded(cfg, out_dir, resume, lambda out: _run(cfg, out, resume=resume, log=log, on_step=on_step, problem=problem,
-                                                          report=report))
+    kwargs = dict(resume=resume, log=log, on_step=on_step, problem=problem, report=report)
+    if cfg.optimizer.method == "population":
+        from tuning.population import run_population
+
+        return run_population(cfg, out_dir, **kwargs)
+    if cfg.optimizer.method in ("sobol", "cmaes"):
+        from tuning.search import run_search
+
+        return run_search(cfg, out_dir, **kwargs)
+    return guarded(cfg, out_dir, resume, lambda out: _run(cfg, out, **kwargs))
 
 
 def guarded(cfg: TuningConfig, out_dir, resume: bool, body: Callable):
@@ -387,12 +396,4 @@ def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None 
     flushed(f"tune: method {method}, at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
             f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps"
             + (f", population {cfg.optimizer.population})" if method != "gradient" else ")"))
-    if method == "population":
-        from tuning.population import run_population
-
-        return run_population(cfg, out_dir, resume=resume, report=report, log=flushed)
-    if method in ("sobol", "cmaes"):
-        from tuning.search import run_search
-
-        return run_search(cfg, out_dir, resume=resume, report=report, log=flushed)
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)
