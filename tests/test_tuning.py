@@ -60,13 +60,15 @@ def test_gradient_matches_central_differences(x64):
     cfg = parse_tuning(tiny_table(), "fd")
     u0 = cfg.spec.initial() + jnp.asarray([0.2, 0.3, -0.1])  # away from the bounds, epsilon > 0
     seeds = jnp.asarray([0, 1], dtype=jnp.uint32)
-    grads = {}
+    grads, values, problems = {}, {}, {}
     for mode, segment in (("forward", 0), ("reverse", 50)):
-        problem = Problem(dataclasses.replace(cfg, gradient=mode, segment=segment))
-        (value, _), grad = problem.value_and_grad(u0, seeds)
-        grads[(mode, segment)] = np.asarray(grad)
-    loss = jax.jit(lambda u: problem._loss(u, seeds, problem.grad_options, problem.train_vehicle)[0])
-    assert abs(float(loss(u0)) - float(value)) < 1e-12 * max(1.0, abs(float(value)))
+        problems[mode] = Problem(dataclasses.replace(cfg, gradient=mode, segment=segment))
+        (value, _), grad = problems[mode].value_and_grad(u0, seeds)
+        grads[(mode, segment)], values[mode] = np.asarray(grad), float(value)
+    # The loss for the differences is the forward-mode program's primal output (the loss itself,
+    # its tangents aside): no third program to compile. The reverse program's value must match it.
+    loss = lambda u: problems["forward"].value_and_grad(u, seeds)[0][0]
+    assert abs(values["reverse"] - values["forward"]) < 1e-12 * max(1.0, abs(values["forward"]))
     h = 1e-6
     fd = np.asarray([(float(loss(u0.at[i].add(h))) - float(loss(u0.at[i].add(-h)))) / (2 * h) for i in range(u0.shape[0])])
     assert np.all(np.abs(fd) > 0), fd

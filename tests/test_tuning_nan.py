@@ -42,17 +42,32 @@ def _diverging_rollout_derivatives():
 
 
 def test_diverging_rollout_has_a_finite_gradient():
-    """A rollout that diverges (frozen by jnp.where) must not leak NaN into the gradient, in either mode.
+    """A rollout that diverges (frozen by jnp.where) must not leak NaN into the gradient, in either
+    mode, in float32 (the precision ``tune`` runs in).
+
+    The float64 half (finite in float64 too, and the two modes' values agreeing on the diverging
+    rollout) is ``test_diverging_rollout_float64_modes_agree`` under ``-m slow``: its two float64
+    programs cost as much to compile as these two (the checkpointed reverse program alone ~70 s
+    of CPU). Its smaller counterpart in the default run is this test (finiteness, both modes) and
+    ``test_tuning.py::test_gradient_matches_central_differences`` (float64 forward and reverse
+    values and gradients agreeing, on a rollout that does not diverge).
+    """
+    (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
+    assert bool(out["diverged"]) and 0.5 < float(out["divergence_time"]) < 1.0, "the test needs a diverging rollout"
+    assert np.isfinite(float(value)) and np.isfinite(float(tangent)), "forward mode"
+    assert bool(out_r["diverged"]) and np.isfinite(float(grad)), "reverse mode"
+
+
+@pytest.mark.slow
+def test_diverging_rollout_float64_modes_agree():
+    """The float64 half of the test above: finite derivatives in both modes, and the two modes agree
+    on the loss.
 
     The saturated rollout is chaotic (rounding differences grow ~1e4-fold before it diverges), so
     the forward and reverse programs, which XLA fuses differently, agree on the loss to float32
     rounding times that growth only; the agreement of the two modes' values is checked in float64,
     where that is far below the bound.
     """
-    (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
-    assert bool(out["diverged"]) and 0.5 < float(out["divergence_time"]) < 1.0, "the test needs a diverging rollout"
-    assert np.isfinite(float(value)) and np.isfinite(float(tangent)), "forward mode"
-    assert bool(out_r["diverged"]) and np.isfinite(float(grad)), "reverse mode"
     with jax.enable_x64(True):
         (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
     assert bool(out["diverged"]) and bool(out_r["diverged"]), "float64: the test needs a diverging rollout"
