@@ -119,7 +119,7 @@ def _p95_ok(values, diverged) -> float:
 
 
 def summarise(entry: dict) -> dict:
-    from tuning.population import wilson_upper
+    from tuning.selection import wilson_upper
 
     d = entry["diverged"]
     return {

@@ -93,7 +93,8 @@ def _run_search(cfg, out, *, resume, log, on_step, problem, report):
     from quadjax.errors import ConfigError
 
     from tuning.job import CHECKPOINT, write_npz
-    from tuning.population import finish, select, sobol_u, step_seeds
+    from tuning.population import finish, sobol_u, step_seeds
+    from tuning.selection import select
 
     opt, spec = cfg.optimizer, cfg.spec
     method, K, C = opt.method, opt.population, len(cfg.scenario_names)
