@@ -23,28 +23,12 @@ import pytest
 from quadjax import cli, engine
 from quadjax import io as qio
 from quadjax.sweep import parse_sweep, write_results
+from test_engine import CONFIG as ENGINE_TEMPLATE
 from test_montecarlo import study_table, write_toml as write_study_toml
 from test_sweep import edit, read_csv, vary, write_toml
-from tuning_helpers import tiny_table
+from tuning_helpers import write_tiny_toml
 
-ENGINE_CONFIG = """\
-scenario = ["hover_d6"]
-seeds = 5
-keep = ["mse_x", "max_error_x", "peak_tilt"]
-[controller]
-preset = ["IAIBSMC"]
-[integration]
-horizon = 0.3
-[metrics]
-mse_window = [0.1, 0.3]
-step_window = [0.0, 0.3]
-[[vary]]
-gain = "epsilon"
-axes = ["x", "y"]
-values = [1.0, 4.0]
-[memory]
-budget_mb = 0.25
-"""
+ENGINE_CONFIG = ENGINE_TEMPLATE.format(budget=0.25)  # test_engine's sweep: 10 rollouts in chunks of 4
 SIMULATE_CONFIG = """\
 scenario = "hover_d6"
 [controller]
@@ -109,26 +93,6 @@ def forbid(monkeypatch, module, name):
     monkeypatch.setattr(module, name, forbidden)
 
 
-def tune_config(path: Path, **sections) -> Path:
-    def dump(value):
-        if isinstance(value, dict):
-            return "{ " + ", ".join(f"{k} = {dump(v)}" for k, v in value.items()) + " }"
-        if isinstance(value, list):
-            return "[" + ", ".join(dump(v) for v in value) + "]"
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        return f'"{value}"' if isinstance(value, str) else repr(value)
-
-    lines = []
-    for name, section in tiny_table(**sections).items():
-        if isinstance(section, dict):
-            lines += [f"[{name}]"] + [f"{k} = {dump(v)}" for k, v in section.items()]
-        else:
-            lines.insert(0, f"{name} = {dump(section)}")
-    path.write_text("\n".join(lines) + "\n")
-    return path
-
-
 # --- --out under a file: a config error, before anything compiles -------------------------------------
 
 
@@ -154,7 +118,7 @@ def test_tune_out_under_a_file(tmp_path, blocker, capsys, monkeypatch):
     import tuning.job
 
     forbid(monkeypatch, tuning.job, "Problem")
-    config = tune_config(tmp_path / "tiny.toml")
+    config = write_tiny_toml(tmp_path / "tiny.toml")
     assert cli.main(["tune", str(config), "--out", str(blocker / "x")]) == 2
     one_line(capsys.readouterr().err, "quadjax: error: output folder", str(blocker / "x"), "cannot be created")
 
@@ -263,7 +227,7 @@ def cheap_problem(monkeypatch):
 
 
 def test_tune_on_a_full_disk_then_resume(tmp_path, disk, capsys, cheap_problem):
-    config = tune_config(tmp_path / "tiny.toml", optimizer={"steps": 2}, checkpoint={"every": 1})
+    config = write_tiny_toml(tmp_path / "tiny.toml", optimizer={"steps": 2}, checkpoint={"every": 1})
     out = tmp_path / "out"
     disk.fill("history.csv")
     assert cli.main(["tune", str(config), "--out", str(out), "--no-report"]) == 74

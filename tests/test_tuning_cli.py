@@ -6,7 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tuning_helpers import tiny_table
+from tuning_helpers import write_tiny_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -17,26 +17,7 @@ def test_cli_tune_then_simulate_the_tuned_gains(tmp_path, capsys):
 
     from quadjax.cli import main
 
-    lines = []
-    table = tiny_table(optimizer={"steps": 2})
-
-    def dump(value):
-        if isinstance(value, dict):
-            return "{ " + ", ".join(f"{k} = {dump(v)}" for k, v in value.items()) + " }"
-        if isinstance(value, list):
-            return "[" + ", ".join(dump(v) for v in value) + "]"
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        return repr(value) if not isinstance(value, str) else f'"{value}"'
-
-    for name, section in table.items():
-        if isinstance(section, dict):
-            lines.append(f"[{name}]")
-            lines += [f"{k} = {dump(v)}" for k, v in section.items()]
-        else:
-            lines.insert(0, f"{name} = {dump(section)}")
-    config = tmp_path / "tiny.toml"
-    config.write_text("\n".join(lines) + "\n")
+    config = write_tiny_toml(tmp_path / "tiny.toml", optimizer={"steps": 2})
     assert tomllib.loads(config.read_text())["parameters"]["gamma"]["bounds"] == [1.0, 500.0]
     assert main(["tune", str(config), "--out", str(tmp_path / "tuned"), "--no-report"]) == 0
     out = capsys.readouterr().out
