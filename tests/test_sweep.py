@@ -237,6 +237,12 @@ def test_a_sweep_from_gains_files_varies_only_the_named_gains(tmp_path):
         np.testing.assert_allclose(row, expected, rtol=1e-6)
     with pytest.raises(ConfigError, match=r"controller.gains_file\[1\] = .*no_such.toml.* does not exist"):
         parse_sweep(edit(controller={"gains_file": [str(tmp_path / "tuned.toml"), str(tmp_path / "no_such.toml")]}))
+    from quadjax.config import parse_controller
+
+    with pytest.raises(ConfigError, match=r"controller.gains_file must be one path here .*got \["):
+        parse_controller({"controller": {"gains_file": ["tuned.toml"]}}, "simulate", tmp_path)
+    with pytest.raises(ConfigError, match=r"controller.gains_file must be a path or a non-empty list of paths; got \[\]"):
+        parse_sweep(edit(controller={"gains_file": []}))
     with pytest.raises(ConfigError, match='two files are named "tuned"'):
         parse_sweep(edit(controller={"gains_file": [str(tmp_path / "tuned.toml"), str(tmp_path / "tuned.toml")]}))
 
