@@ -7,10 +7,10 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-# Stages 2-4 of the classical Runge-Kutta tableau: node c_i (also the a_{i,i-1} that scales the
-# previous stage) and weight 6 b_i.
-_RK4_NODES = (0.5, 0.5, 1.0)
-_RK4_WEIGHTS = (2.0, 2.0, 1.0)
+# The classical Runge-Kutta tableau: node c_i (also the a_{i,i-1} that scales the previous
+# stage) and weight 6 b_i of stages 1-4.
+_RK4_NODES = (0.0, 0.5, 0.5, 1.0)
+_RK4_WEIGHTS = (1.0, 2.0, 2.0, 1.0)
 # Leaves per packed array: XLA:CPU computes the leaves of a stack of at most 8 inside the loop
 # that writes it (a longer one it copies from separately computed arrays).
 _GROUP = 8
@@ -55,17 +55,16 @@ def rk4_step(vector_field: Callable, t, y, dt):
     with the new state, so outputs computed at the start of the step cost nothing extra.
 
     The same arithmetic in the same order as the four stages written out, arranged for XLA
-    (see benchmarks/README.md): stages 2-4 run as a ``lax.scan`` over the tableau
-    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment += 6 b_i k_i), which makes each stage's
-    input a stored loop value, so XLA cannot inline one stage's whole expression into every
-    fused loop of the next; the state, the slopes and the increment are packed (``packing``)
-    into a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each; the
-    vector field is traced twice instead of four times.
+    (see benchmarks/README.md): the four stages run as a ``lax.scan`` over the tableau
+    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment += 6 b_i k_i; stage 1 reads y itself,
+    since 0 * dt * 0 adds nothing), which makes each stage's input a stored loop value, so XLA
+    cannot inline one stage's whole expression into every fused loop of the next, and traces
+    and compiles the vector field once, not once per stage (a third less compilation for the
+    rollouts' gradients); the state, the slopes and the increment are packed (``packing``) into
+    a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each.
     """
     pack, unpack = packing(y)
     y0 = pack(y)
-    k1, aux = vector_field(t, y)
-    k1 = pack(k1)
     dtype = jnp.result_type(dt, float)
 
     def stage(carry, following):
@@ -76,15 +75,16 @@ def rk4_step(vector_field: Callable, t, y, dt):
         # component instead of recomputing y + c dt k from two.
         y_stage, increment, node, weight = carry
         next_node, next_weight = following
-        k = pack(vector_field(t + node * dt, unpack(y_stage))[0])
+        slope, aux = vector_field(t + node * dt, unpack(y_stage))
+        k = pack(slope)
         increment = jax.tree_util.tree_map(lambda s, ki: s + weight * ki, increment, k)
-        return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight), None
+        return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight), aux
 
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
     following = (jnp.append(nodes[1:], 0.0), jnp.append(weights[1:], 0.0))
-    y2 = _axpy(nodes[0] * dt, k1, y0)
-    (_, increment, _, _), _ = jax.lax.scan(stage, (y2, k1, nodes[0], weights[0]), following)
-    return unpack(_axpy(dt / 6.0, increment, y0)), aux
+    zero = jax.tree_util.tree_map(jnp.zeros_like, y0)
+    (_, increment, _, _), aux = jax.lax.scan(stage, (y0, zero, nodes[0], weights[0]), following)
+    return unpack(_axpy(dt / 6.0, increment, y0)), jax.tree_util.tree_map(lambda a: a[0], aux)
 
 
 def euler_step(vector_field: Callable, t, y, dt):
