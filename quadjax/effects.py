@@ -137,8 +137,16 @@ def wind_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
 
 
 def sensor_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
-    """Standard normal sensor noise over step k, (12,), one sample per hold interval."""
-    return jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, 1), step // hold), (12,), dtype=jnp.result_type(dt))
+    """Standard normal sensor noise over step k, (12,), one sample per hold interval.
+
+    Drawn every step by default, so its cost is part of every step. JAX's default threefry
+    scheme (``jax_threefry_partitionable``) spends one threefry hash per 32-bit word; its
+    original scheme, used here, gets two words from each hash (6 hashes for the 12 normals
+    instead of 12), which halves the draw's cost (benchmarks/README.md). Same distribution, same
+    key; only which bits make up which sample differ from the default scheme.
+    """
+    with jax.threefry_partitionable(False):
+        return jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, 1), step // hold), (12,), dtype=jnp.result_type(dt))
 
 
 def effects_key(key: jax.Array) -> jax.Array:

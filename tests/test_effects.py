@@ -117,6 +117,22 @@ def test_ring_buffer_delays_by_exactly_k_steps(delay):
     np.testing.assert_array_equal(np.asarray(measured), np.asarray(expected))  # bit for bit
 
 
+@pytest.mark.parametrize("hold", [1, 10])
+def test_sensor_noise_is_white_standard_normal_and_held(hold):
+    # 6,000 steps x 12 channels of one key: mean 0, variance 1, no lag-1 or cross-channel
+    # correlation between hold intervals (each within about 4 sigma of its sampling spread), and
+    # the sample is constant over a hold interval.
+    steps = jnp.arange(6000)
+    noise = np.asarray(jax.vmap(lambda k: fx.sensor_noise(jax.random.key(3), k, jnp.asarray(1e-3), hold))(steps))
+    held = noise[::hold]
+    n = held.size
+    assert abs(held.mean()) < 4 / np.sqrt(n) and abs(held.var() - 1) < 4 * np.sqrt(2 / n)
+    lag1 = np.mean(held[1:] * held[:-1])
+    cross = np.corrcoef(held.T)[np.triu_indices(12, 1)]
+    assert abs(lag1) < 4 / np.sqrt(n) and np.max(np.abs(cross)) < 4.5 / np.sqrt(len(held))
+    np.testing.assert_array_equal(noise, np.repeat(held, hold, axis=0))
+
+
 def test_controller_sees_the_delayed_sample_and_the_true_state_at_zero_delay():
     signal = jax.random.normal(jax.random.key(2), (30, 12))
     options = fx.EffectOptions(sensors=True, max_delay=5)
