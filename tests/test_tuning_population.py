@@ -153,6 +153,28 @@ def test_baselines_are_reproducible_and_count_their_rollouts(method, tmp_path):
     assert cfg.spec.within_bounds(jnp.asarray(a.u))
 
 
+def test_cmaes_resume_equals_an_uninterrupted_run(tmp_path):
+    """CMA-ES is the default job's method: a job killed between checkpoints resumes from the last
+    one (its evosax state, every point tried) and ends where the uninterrupted job ends."""
+    pytest.importorskip("evosax")
+    cfg = parse_tuning(tiny_table(optimizer={"method": "cmaes", "population": 4, "steps": 4, "survivors": 1}, seeds=SEEDS), "tiny")
+    problem = _shared_problem(cfg)  # the shapes of the baselines test above: nothing new to compile
+    full = run_search(cfg, tmp_path / "full", log=quiet, problem=problem)
+
+    def kill_after_round_3(step):
+        if step == 3:  # checkpoint every 2 rounds: round 3 is lost
+            raise Killed
+
+    with pytest.raises(Killed):
+        run_search(cfg, tmp_path / "killed", log=quiet, problem=problem, on_step=kill_after_round_3)
+    lines = []
+    resumed = run_search(cfg, tmp_path / "killed", resume=True, log=lines.append, problem=problem)
+    assert any("resuming" in line and "round 2" in line for line in lines)
+    np.testing.assert_array_equal(resumed.u, full.u)
+    assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
+    assert (tmp_path / "killed" / "tuned_gains.toml").read_text() == (tmp_path / "full" / "tuned_gains.toml").read_text()
+
+
 _PROBLEMS = {}
 
 
