@@ -86,11 +86,15 @@ def test_bad_input_fails_before_anything_compiles(tmp_path, monkeypatch):
     def no_problem(*args, **kwargs):
         raise AssertionError("a Problem was built for an invalid config")
 
+    import tuning.search
+
     monkeypatch.setattr(job_module, "Problem", no_problem)
-    text = DEFAULT.read_text().replace("learning_rate = ", "learning_rate = -")
+    monkeypatch.setattr(tuning.search, "Problem", no_problem)  # the default job's method (cmaes) builds it there
+    text = DEFAULT.read_text().replace("sigma = 0.3", "sigma = -0.3")
+    assert text != DEFAULT.read_text()  # the mutation applies (else this would run the whole default job)
     path = tmp_path / "bad.toml"
     path.write_text(text)
-    with pytest.raises(ConfigError, match="optimizer.learning_rate"):
+    with pytest.raises(ConfigError, match="optimizer.sigma"):
         job_module.run_config(path, tmp_path / "out")
     assert not (tmp_path / "out").exists()
 
