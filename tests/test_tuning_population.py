@@ -105,23 +105,30 @@ class Killed(Exception):
     pass
 
 
-def test_population_resume_equals_an_uninterrupted_run(pop, tmp_path):
-    cfg, problem = pop
-    full = run_population(cfg, tmp_path / "full", log=quiet, problem=problem)
+def _killed_and_resumed(run_job, cfg, problem, tmp_path):
+    """(uninterrupted result, resumed result, the resumed job's log): the job is killed after step 3
+    (checkpoint_every = 2: step 3 is lost), then resumed from its checkpoint of step 2."""
+    full = run_job(cfg, tmp_path / "full", log=quiet, problem=problem)
 
-    def kill_after_step_3(state):
-        if state.step == 3:  # checkpoint_every = 2: step 3 is lost
+    def kill_after_step_3(state):  # the population job passes its state, the search jobs the step
+        if getattr(state, "step", state) == 3:
             raise Killed
 
     with pytest.raises(Killed):
-        run_population(cfg, tmp_path / "killed", log=quiet, problem=problem, on_step=kill_after_step_3)
+        run_job(cfg, tmp_path / "killed", log=quiet, problem=problem, on_step=kill_after_step_3)
     lines = []
-    resumed = run_population(cfg, tmp_path / "killed", resume=True, log=lines.append, problem=problem)
-    assert any("resuming" in line and "step 2" in line for line in lines)
+    resumed = run_job(cfg, tmp_path / "killed", resume=True, log=lines.append, problem=problem)
     np.testing.assert_array_equal(resumed.u, full.u)
     assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
-    assert [r["alive"] for r in resumed.history] == [r["alive"] for r in full.history]
     assert (tmp_path / "killed" / "tuned_gains.toml").read_text() == (tmp_path / "full" / "tuned_gains.toml").read_text()
+    return full, resumed, lines
+
+
+def test_population_resume_equals_an_uninterrupted_run(pop, tmp_path):
+    cfg, problem = pop
+    full, resumed, lines = _killed_and_resumed(run_population, cfg, problem, tmp_path)
+    assert any("resuming" in line and "step 2" in line for line in lines)
+    assert [r["alive"] for r in resumed.history] == [r["alive"] for r in full.history]
     with pytest.raises(ConfigError, match="--resume"):
         run_population(cfg, tmp_path / "full", log=quiet, problem=problem)
 
@@ -159,20 +166,8 @@ def test_cmaes_resume_equals_an_uninterrupted_run(tmp_path):
     pytest.importorskip("evosax")
     cfg = parse_tuning(tiny_table(optimizer={"method": "cmaes", "population": 4, "steps": 4, "survivors": 1}, seeds=SEEDS), "tiny")
     problem = _shared_problem(cfg)  # the shapes of the baselines test above: nothing new to compile
-    full = run_search(cfg, tmp_path / "full", log=quiet, problem=problem)
-
-    def kill_after_round_3(step):
-        if step == 3:  # checkpoint every 2 rounds: round 3 is lost
-            raise Killed
-
-    with pytest.raises(Killed):
-        run_search(cfg, tmp_path / "killed", log=quiet, problem=problem, on_step=kill_after_round_3)
-    lines = []
-    resumed = run_search(cfg, tmp_path / "killed", resume=True, log=lines.append, problem=problem)
+    _, _, lines = _killed_and_resumed(run_search, cfg, problem, tmp_path)
     assert any("resuming" in line and "round 2" in line for line in lines)
-    np.testing.assert_array_equal(resumed.u, full.u)
-    assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
-    assert (tmp_path / "killed" / "tuned_gains.toml").read_text() == (tmp_path / "full" / "tuned_gains.toml").read_text()
 
 
 _PROBLEMS = {}
