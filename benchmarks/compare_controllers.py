@@ -40,16 +40,6 @@ TUNED = {"AIBC": ("c_i", "c_next", "lambda_i", "gamma"), "IAIBC": ("c_i", "c_nex
 COLUMN = {"hover_d6": "hover", "ellipse_d6": "tracking"}
 
 
-def _toml(value) -> str:
-    if isinstance(value, dict):
-        return "{ " + ", ".join(f"{k} = {_toml(v)}" for k, v in value.items()) + " }"
-    if isinstance(value, list):
-        return "[" + ", ".join(_toml(v) for v in value) + "]"
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    return f'"{value}"' if isinstance(value, str) else repr(value)
-
-
 def job_table(controller: str, scenario: str, generations: int, out: Path) -> dict:
     table = tomllib.loads(DEFAULT_JOB.read_text())
     table.update(
@@ -65,17 +55,6 @@ def job_table(controller: str, scenario: str, generations: int, out: Path) -> di
     return table
 
 
-def write_toml(path: Path, table: dict) -> None:
-    lines = [f"{k} = {_toml(v)}" for k, v in table.items() if not isinstance(v, dict)]
-    for key, block in table.items():
-        if key == "parameters":
-            for name, spec in block.items():
-                lines += [f"[parameters.{name}]"] + [f"{k} = {_toml(v)}" for k, v in spec.items()]
-        elif isinstance(block, dict):
-            lines += [f"[{key}]"] + [f"{k} = {_toml(v)}" for k, v in block.items()]
-    path.write_text("\n".join(lines) + "\n")
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("out", type=Path)
@@ -84,6 +63,7 @@ def main(argv=None) -> int:
     parser.add_argument("--dry-run", action="store_true", help="write the configs and check them, run nothing")
     args = parser.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    from quadjax.io import toml_text
     from tuning.config import load_tuning
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -92,7 +72,7 @@ def main(argv=None) -> int:
         for controller in TUNED:
             name = f"{controller.lower()}_{scenario}"
             config = args.out / f"{name}.toml"
-            write_toml(config, job_table(controller, scenario, args.generations, args.out / name))
+            config.write_text(toml_text(job_table(controller, scenario, args.generations, args.out / name)))
             cfg = load_tuning(config)  # refused here, before anything runs, if the table is wrong
             print(f"{config}: {cfg.spec.size} gains ({', '.join(cfg.spec.labels)})", flush=True)
             if args.dry_run:

@@ -1,4 +1,4 @@
-"""Output files: the output-folder check, atomic writes and CSV tables; a failed write is a ``FilesystemError``.
+"""Output files: the output-folder check, atomic writes, CSV tables and TOML text; a failed write is a ``FilesystemError``.
 
 Every file quadjax writes goes through ``atomic_write_bytes``: the bytes go to a temporary file
 beside the target (``.NAME.PID.tmp``), are flushed to disk, then renamed over the target. So a
@@ -13,13 +13,14 @@ from __future__ import annotations
 import csv
 import errno
 import io as _io
+import math
 import os
 import tempfile
 from pathlib import Path
 
 from quadjax.errors import ConfigError, FilesystemError
 
-__all__ = ["FilesystemError", "atomic_write_bytes", "atomic_write_text", "check_output_folder", "csv_text", "write_csv"]
+__all__ = ["FilesystemError", "atomic_write_bytes", "atomic_write_text", "check_output_folder", "csv_text", "toml_text", "write_csv"]
 
 
 def _write_file(path: Path, data: bytes) -> None:
@@ -69,6 +70,45 @@ def csv_text(header, rows, *, lineterminator: str = "\r\n") -> str:
     writer.writerow(header)
     writer.writerows(rows)
     return buffer.getvalue()
+
+
+def toml_text(table: dict) -> str:
+    """A config table as TOML text: the shapes the shipped configs use (nested tables, arrays of
+    tables, inline tables in lists); ``tomllib.loads(toml_text(t)) == t`` for each of them
+    (tests/test_config_kinds.py). For tools that write configs (benchmarks, tests)."""
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, float):
+            return {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan" if math.isnan(v) else repr(v))
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
+        return repr(v)
+
+    lines = []
+    is_tables = lambda v: isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
+
+    def emit(t, prefix):
+        for k, v in t.items():
+            if not isinstance(v, dict) and not is_tables(v):
+                lines.append(f"{k} = {value(v)}")
+        for k, v in t.items():
+            name = f"{prefix}.{k}" if prefix else k
+            if isinstance(v, dict):
+                lines.append(f"[{name}]")
+                emit(v, name)
+            elif is_tables(v):
+                for item in v:
+                    lines.append(f"[[{name}]]")
+                    emit(item, name)
+
+    emit(table, "")
+    return "\n".join(lines) + "\n"
 
 
 def write_csv(path, header, rows, *, lineterminator: str = "\r\n") -> Path:

@@ -27,48 +27,12 @@ import quadjax.sweep
 import tuning.job
 from quadjax import cli
 from quadjax.config import CONFIG_DIR, ConfigError, load_preset, write_gains_file
+from quadjax.io import toml_text
 from conftest import CompileCounter
 
 COMMANDS = {"simulate": "simulate", "sweeps": "sweep", "studies": "montecarlo", "tuning": "tune"}
 SHIPPED = {f"{folder}/{p.stem}": p for folder in COMMANDS for p in sorted((CONFIG_DIR / folder).glob("*.toml"))}
 BASES = {name: tomllib.loads(path.read_text()) for name, path in SHIPPED.items()}
-
-
-def toml_text(table: dict) -> str:
-    """A TOML writer for the config shapes shipped (nested tables, arrays of tables, inline tables in lists)."""
-
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, float):
-            return {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan" if math.isnan(v) else repr(v))
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
-        return repr(v)
-
-    lines = []
-    is_tables = lambda v: isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
-
-    def emit(t, prefix):
-        for k, v in t.items():
-            if not isinstance(v, dict) and not is_tables(v):
-                lines.append(f"{k} = {value(v)}")
-        for k, v in t.items():
-            name = f"{prefix}.{k}" if prefix else k
-            if isinstance(v, dict):
-                lines.append(f"[{name}]")
-                emit(v, name)
-            elif is_tables(v):
-                for item in v:
-                    lines.append(f"[[{name}]]")
-                    emit(item, name)
-
-    emit(table, "")
-    return "\n".join(lines) + "\n"
 
 
 def test_writer_round_trips_every_shipped_config():

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 
+from quadjax.io import toml_text
+
 TINY = {
     "description": "tiny test job",
     "controller": {"preset": "IAIBSMC", "column": "hover"},
@@ -38,21 +40,5 @@ def tiny_table(**sections) -> dict:
 
 def write_tiny_toml(path, **sections):
     """``tiny_table(**sections)`` written as a tune config file at ``path``; returns the path."""
-
-    def dump(value):
-        if isinstance(value, dict):
-            return "{ " + ", ".join(f"{k} = {dump(v)}" for k, v in value.items()) + " }"
-        if isinstance(value, list):
-            return "[" + ", ".join(dump(v) for v in value) + "]"
-        if isinstance(value, bool):
-            return "true" if value else "false"
-        return f'"{value}"' if isinstance(value, str) else repr(value)
-
-    lines = []
-    for name, section in tiny_table(**sections).items():
-        if isinstance(section, dict):
-            lines += [f"[{name}]"] + [f"{k} = {dump(v)}" for k, v in section.items()]
-        else:
-            lines.insert(0, f"{name} = {dump(section)}")
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(toml_text(tiny_table(**sections)))
     return path
