@@ -22,6 +22,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from quadjax import cli
+from quadjax.io import toml_text
 from quadjax.config import (
     COLUMNS,
     CONFIG_DIR,
@@ -499,37 +500,7 @@ BAD_FOR_CLI = ["dt zero", "unknown k_estimate", "window past the horizon", "dupl
 
 
 def _write_toml(path, table) -> None:
-    """A tiny TOML writer for the config shapes used here (tables, arrays of tables, scalars, lists)."""
-
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, float):
-            return {math.inf: "inf", -math.inf: "-inf"}.get(v, "nan" if math.isnan(v) else repr(v))
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = []
-
-    def emit(t, prefix):
-        for k, v in t.items():
-            if not isinstance(v, dict) and not (isinstance(v, list) and v and all(isinstance(x, dict) for x in v)):
-                lines.append(f"{k} = {value(v)}")
-        for k, v in t.items():
-            name = f"{prefix}.{k}" if prefix else k
-            if isinstance(v, dict):
-                lines.append(f"[{name}]")
-                emit(v, name)
-            elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-                for item in v:
-                    lines.append(f"[[{name}]]")
-                    emit(item, name)
-
-    emit(table, "")
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(toml_text(table))
 
 
 def test_toml_writer_round_trips_the_bases(tmp_path):

@@ -28,34 +28,14 @@ from quadjax import montecarlo as mc
 from quadjax.config import ConfigError, load_preset, load_scenario
 from quadjax.engine import Interrupted
 from quadjax.params import PAPER_VEHICLE
+from quadjax.io import toml_text
 from conftest import CompileCounter
 
 
 
 
 def write_toml(path: Path, table: dict) -> Path:
-    """A small TOML writer: scalars, lists, inline tables, tables (one level of nesting), arrays of tables."""
-
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
-        return repr(v)
-
-    is_tables = lambda v: isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
-    lines = [f"{k} = {value(v)}" for k, v in table.items() if not isinstance(v, dict) and not is_tables(v)]
-    for k, v in table.items():
-        if isinstance(v, dict):
-            lines += [f"[{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-        elif is_tables(v):
-            for item in v:
-                lines += [f"[[{k}]]"] + [f"{kk} = {value(vv)}" for kk, vv in item.items()]
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(toml_text(table))
     return path
 
 HORIZON = 0.3

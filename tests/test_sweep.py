@@ -24,6 +24,7 @@ import pytest
 import quadjax.engine
 import quadjax.simulate
 from quadjax import cli
+from quadjax.io import toml_text
 from quadjax.config import ConfigError, load_gains_file, load_preset, load_simulate
 from quadjax.control import GAIN_NAMES
 from quadjax.disturbances import AXES
@@ -45,26 +46,7 @@ BASE = {
 
 
 def write_toml(path: Path, table: dict) -> Path:
-    """A small TOML writer for sweep configs (scalars, lists, tables, arrays of tables)."""
-
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    is_tables = lambda v: isinstance(v, list) and v and all(isinstance(x, dict) for x in v)
-    lines = [f"{k} = {value(v)}" for k, v in table.items() if not isinstance(v, dict) and not is_tables(v)]
-    for k, v in table.items():
-        if isinstance(v, dict):
-            lines += [f"[{k}]"] + [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-        elif is_tables(v):
-            for item in v:
-                lines += [f"[[{k}]]"] + [f"{kk} = {value(vv)}" for kk, vv in item.items()]
-    path.write_text("\n".join(lines) + "\n")
+    path.write_text(toml_text(table))
     return path
 
 
