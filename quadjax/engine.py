@@ -271,11 +271,14 @@ def make_runner(job: Job, chunk_size: int):
     devices = jax.local_devices()
     mesh = Mesh(np.array(devices), ("batch",))
     sharded = NamedSharding(mesh, PartitionSpec("batch"))
+    # A multiple of the device count, also when a job resumes on more devices than it started on
+    # (the stored chunk size is kept, so that the chunk files stay the same).
+    batch = -(-chunk_size // len(devices)) * len(devices)
 
     traced = _with_trajectory(job.trajectory, job.options) if job.trajectory is not None else None
 
     def run(indices: np.ndarray) -> dict:
-        padded = np.concatenate([indices, np.full(chunk_size - len(indices), indices[-1])])
+        padded = np.concatenate([indices, np.full(batch - len(indices), indices[-1])])
         inputs = job.make_inputs(padded)
         inputs = jax.device_put(inputs, sharded)
         if traced is None:

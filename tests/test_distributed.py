@@ -211,3 +211,23 @@ def test_bad_distributed_flags_are_one_error_line(setup, tmp_path, flags, fragme
     assert err.startswith("quadjax: error: cannot start the multi-process runtime") and fragment in err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert not (tmp_path / "out").exists()
+
+
+def test_resume_on_more_devices_keeps_the_chunks_and_the_table(setup, tmp_path):
+    """A job started on 1 device with an odd chunk size (7) and resumed on 2 devices: the stored
+    chunk size is kept (each chunk padded to a multiple of the device count) and the tables are the
+    reference's (rollouts.csv and the rest, byte for byte)."""
+    config, env, reference = setup
+    odd = tmp_path / "odd.toml"
+    odd.write_text(CONFIG.replace("budget_mb = 0.5", "budget_mb = 0.45"))
+    out = tmp_path / "out"
+    code, _, err = communicate(sweep_process([odd, "--out", out], env))
+    assert code == 0, err[-3000:]
+    assert "12 rollouts in 2 chunks of 7 over 1 device(s)" in err
+    (out / "chunks" / "chunk_000001.npz").unlink()  # as if killed before the last chunk
+    two = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
+    code, _, err = communicate(sweep_process([odd, "--out", out, "--resume"], two))
+    assert code == 0, err[-3000:]
+    assert "12 rollouts in 2 chunks of 7 over 2 device(s); 1 chunk(s) already done" in err
+    for name in TABLES:
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
