@@ -25,6 +25,7 @@ import quadjax.montecarlo
 import quadjax.simulate
 import quadjax.sweep
 import tuning.job
+import tuning.search
 from quadjax import cli
 from quadjax.config import CONFIG_DIR, ConfigError, load_preset, write_gains_file
 from quadjax.io import toml_text
@@ -51,6 +52,7 @@ def no_job(monkeypatch):
     monkeypatch.setattr(sys.modules["quadjax.montecarlo.run"], "run_job", forbidden)  # the module, not the function run
     monkeypatch.setattr(quadjax.simulate, "simulate_batch", forbidden)
     monkeypatch.setattr(tuning.job, "Problem", forbidden)
+    monkeypatch.setattr(tuning.search, "Problem", forbidden)  # the cmaes and sobol jobs build theirs there
 
 
 _WARM = []

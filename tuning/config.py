@@ -23,6 +23,9 @@ Tables (see ``configs/tuning/iaibsmc_hover_d6.toml`` for a commented example):
     [output]       dir
     [report]       enabled, scenarios, seeds, save_every
     [memory]       max_rollouts (the job's training and validation rollouts; --max-rollouts)
+    [uncertainty], [[disturbance]], [wind], [sensors], [sampling] seed
+                   a robust job: the random inputs of a Monte Carlo study (the study's blocks), seed s
+                   flying trial s of their draw (``tuning.uncertainty``)
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ import math
 from pathlib import Path
 
 from quadjax.config import (
-    MAX_SEED, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top, is_finite, load_toml,
+    FLOAT_MAX, MAX_SEED, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top, is_finite, load_toml,
     parse_controller, parse_integration, parse_limits, parse_memory, parse_metrics, parse_options, parse_output,
     parse_scenarios, read_bool, read_choice, read_int, read_names, read_number, read_seed_set, scenario_names, show,
 )
@@ -49,7 +52,8 @@ from tuning.optimizer_config import (  # noqa: F401  (re-exported: the [optimize
 from tuning.params import AXES, TRANSFORMS, TUNABLE, Entry, ParamSpec
 
 TOP_KEYS = ("description", "controller", "scenario", "options", "limits", "integration", "metrics", "parameters", "loss",
-            "seeds", "optimizer", "gradient", "checkpoint", "output", "report", "memory")
+            "seeds", "optimizer", "gradient", "checkpoint", "output", "report", "memory",
+            "sampling", "uncertainty", "disturbance", "wind", "sensors")  # the last five: a robust job (tuning.uncertainty)
 PARAMETER_KEYS = ("axes", "bounds", "transform", "init")
 LOSS_KEYS = ("scenario_weights", "axis_weights", "max_error_weight", "max_error_power",
              "effort_weight", "tilt_weight", "tilt_penalty_deg", "actuator_weight", "divergence_weight", "cvar",
@@ -110,6 +114,12 @@ class TuningConfig:
     source: dict = dataclasses.field(repr=False, compare=False, default_factory=dict)
     n_rollouts: int = 0  # training and validation rollouts at most (early stopping can end sooner)
     divergence_position_error: float = DIVERGENCE_POSITION_ERROR  # m, limits.divergence_position_error (the fly-away bound)
+    random_inputs: object = None  # quadjax.montecarlo.spec.RandomInputs of a robust job (tuning.uncertainty), else None
+
+    @property
+    def effect_options(self):
+        """The effects a robust job's draws need compiled in (None: a nominal job)."""
+        return None if self.random_inputs is None else self.random_inputs.effect_options
 
 
 # --- pieces ----------------------------------------------------------------------------------
@@ -151,8 +161,8 @@ def parse_parameters(table, base: Gains, label: str, where: str = "parameters") 
         groups = _axis_groups(sub.get("axes", "all"), f"{pwhere}.axes")
         bounds = sub["bounds"]
         if (not isinstance(bounds, list) or len(bounds) != 2
-                or not all(isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in bounds)):
-            raise ConfigError(f"{pwhere}.bounds must be [low, high] (two finite numbers), got {bounds!r}")
+                or not all(is_finite(b) for b in bounds)):
+            raise ConfigError(f"{pwhere}.bounds must be [low, high] (two finite numbers within float32, |x| <= {FLOAT_MAX:g}), got {bounds!r}")
         low, high = float(bounds[0]), float(bounds[1])
         default_transform = "log" if low > 0 else "linear"
         transform = read_choice(sub, "transform", pwhere, TRANSFORMS, default_transform)
@@ -164,7 +174,7 @@ def parse_parameters(table, base: Gains, label: str, where: str = "parameters") 
         if inits is not None:
             inits = [inits] * len(groups) if isinstance(inits, (int, float)) and not isinstance(inits, bool) else inits
             if (not isinstance(inits, list) or len(inits) != len(groups)
-                    or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in inits)):
+                    or not all(is_finite(v) for v in inits)):
                 raise ConfigError(f"{pwhere}.init must be a number or one number per axis group ({len(groups)}), got {sub['init']!r}")
         for n, axes in enumerate(groups):
             names = " ".join(AXES[i] for i in axes)
@@ -334,8 +344,11 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         save_every=read_int(report, "save_every", "report", 20, minimum=1, maximum=n_steps, what="(the number of steps)"),
         horizon=read_number(report, "horizon", "report", 0.0, positive=True) if "horizon" in report else None,
     )
+    random_inputs = _parse_random_inputs(table, dt, (*train, *validation, *test))
     determining = {k: table.get(k) for k in ("controller", "scenario", "options", "limits", "integration", "metrics", "parameters",
                                              "loss", "seeds", "optimizer", "gradient")}
+    # A robust job's blocks (only when given, so that a nominal job's fingerprint stays as it was).
+    determining.update({k: table[k] for k in ("sampling", "uncertainty", "disturbance", "wind", "sensors") if k in table})
     fingerprint = hashlib.sha256(json.dumps(determining, sort_keys=True, default=str).encode()).hexdigest()[:16]
     return TuningConfig(
         name=name, description=description, label=label, base_gains=base, spec=spec, controller_options=options,
@@ -345,8 +358,25 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         train_seeds=train, validation_seeds=validation, test_seeds=test, batch=batch, shuffle_seed=shuffle,
         optimizer=optimizer, gradient=mode, segment=segment, checkpoint_every=every, output_dir=Path(out_dir),
         report=rep, fingerprint=fingerprint, source=table, n_rollouts=n_rollouts,
-        divergence_position_error=limits.divergence_position_error,
+        divergence_position_error=limits.divergence_position_error, random_inputs=random_inputs,
     )
+
+
+def _parse_random_inputs(table: dict, dt: float, seeds: tuple):
+    """A robust job's random inputs (the study blocks, ``tuning.uncertainty``), or None."""
+    from quadjax.montecarlo.spec import RANDOM_BLOCKS, parse_random_inputs
+    from tuning.uncertainty import MAX_ROBUST_SEED
+
+    sampling = check_keys(table.get("sampling", {}), ("seed",), "sampling", moved={
+        "trials": "a tuning job's trials are its seeds: seed s flies trial s of the draw (seeds.train, validation, test)"})
+    if "sampling" in table and not any(k in table for k in RANDOM_BLOCKS):
+        raise ConfigError(f"sampling.seed seeds the draws of a robust job; give at least one of {', '.join(RANDOM_BLOCKS)} (or delete [sampling])")
+    seed = read_int(sampling, "seed", "sampling", 0, maximum=MAX_SEED, what="(seeds are uint32)")
+    inputs = parse_random_inputs(table, dt, seed, 1)
+    if inputs is not None and max(seeds) > MAX_ROBUST_SEED:
+        raise ConfigError(f"seeds: a robust job's seeds must be <= {MAX_ROBUST_SEED} (seed s flies trial s of the draw); "
+                          f"the largest is {max(seeds)}")
+    return inputs
 
 
 def load_tuning(path, max_rollouts: int | None = None) -> TuningConfig:
