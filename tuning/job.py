@@ -68,24 +68,43 @@ class Problem:
         self.base = cfg.base_gains
         limited = cfg.rotor_limits is not None
         away = cfg.divergence_position_error
+        effects = cfg.effect_options
         self.grad_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, gradient=cfg.gradient,
                                          segment=cfg.segment, rotor_chain=limited and cfg.train_saturation,
-                                         divergence_position_error=away)
+                                         divergence_position_error=away, effects=effects)
         self.eval_options = loss_options(cfg.n_steps, cfg.controller_options, cfg.terms, rotor_chain=limited,
-                                         divergence_position_error=away)
-        self.value_and_grad = jax.jit(self._value_and_grad)
-        self.evaluate = jax.jit(self._evaluate)
-        self.evaluate_many = jax.jit(jax.vmap(self._evaluate))  # candidates (K, P) with seeds (K, S)
+                                         divergence_position_error=away, effects=effects)
+        # A robust job's per-seed draws (tuning.uncertainty): an argument of the compiled functions,
+        # not a constant folded into them.
+        self.draws = None
+        if cfg.random_inputs is not None:
+            from tuning.uncertainty import draw
+
+            self.draws = draw(cfg.random_inputs, cfg.scenario_names, (*cfg.train_seeds, *cfg.validation_seeds, *cfg.test_seeds))
+        self.value_and_grad = self._with_draws(jax.jit(self._value_and_grad))
+        self.evaluate = self._with_draws(jax.jit(self._evaluate))
+        self.evaluate_many = self._with_draws(jax.jit(jax.vmap(self._evaluate, in_axes=(0, 0, None))))  # candidates (K, P), seeds (K, S)
+
+    def _with_draws(self, jitted):
+        """``f(u, seeds)`` of a function jitted as ``f(u, seeds, draws)``; a robust job's seeds are checked first."""
+        from tuning.uncertainty import check_seeds
+
+        def call(u, seeds):
+            check_seeds(self.draws, getattr(seeds, "seeds", seeds))  # population: Slots
+            return jitted(u, seeds, self.draws)
+
+        return call
 
     def gains(self, u) -> Gains:
         return self.spec.to_gains(u, self.base)
 
-    def _loss(self, u, seeds, options, vehicle):
-        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, self.dt, options)
+    def _loss(self, u, seeds, options, vehicle, draws):
+        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, self.dt, options,
+                          draws)
 
-    def _value_and_grad(self, u, seeds):
+    def _value_and_grad(self, u, seeds, draws):
         """(loss, per-rollout dict), gradient (P,)."""
-        f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle)
+        f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle, draws)
         if self.cfg.gradient == "reverse":
             return jax.value_and_grad(f, has_aux=True)(u)
         # Forward mode: one tangent per parameter; the primal does not depend on the tangent, so
@@ -94,8 +113,8 @@ class Problem:
         loss, tangents, per = jax.vmap(one, out_axes=(None, 0, None))(jnp.eye(u.shape[0], dtype=u.dtype))
         return (loss, per), tangents
 
-    def _evaluate(self, u, seeds):
-        return self._loss(u, seeds, self.eval_options, self.vehicle)
+    def _evaluate(self, u, seeds, draws):
+        return self._loss(u, seeds, self.eval_options, self.vehicle, draws)
 
 
 # --- optax -----------------------------------------------------------------------------------------

@@ -198,8 +198,13 @@ def _metric_windows(windows: LossWindows) -> MetricWindows:
     return MetricWindows(windows.mse, windows.max_error, windows.max_error, windows.max_error)
 
 
-def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions) -> dict:
+def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
+                  perturbation=None) -> dict:
     """N independent rollouts: gains, scenarios, windows and seeds all with the same leading axis N.
+
+    ``perturbation``: a ``tuning.uncertainty.Perturbation`` per rollout (leading axis N) for a
+    robust job, applied to the scenarios and the (rotor-limited) vehicle; ``options.effects`` must
+    compile in what it needs (``loss_options(effects=...)``).
 
     ``options.metrics`` must be a ``LossTerms``. Returns the per-rollout dict (objective, mse (3,),
     max_error (3,) smooth, effort, tilt, actuator, divergence (the penalty terms before weighting),
@@ -210,41 +215,57 @@ def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     if not isinstance(options.metrics, LossTerms):
         raise ValueError(f"options.metrics must be a tuning.loss.LossTerms, got {options.metrics!r}")
     n = jnp.shape(seeds)[0]
-    p = simulate.params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n),
-                        _metric_windows(windows), options)
+    vehicles, effects = broadcast(vehicle, n), None
+    if perturbation is not None:
+        from tuning.uncertainty import apply
+
+        scenarios, vehicles, effects = apply(perturbation, scenarios, vehicles)
+    p = simulate.params(gains, scenarios, seeds, vehicles, broadcast(model, n), _metric_windows(windows), options, effects)
     per, trajectory = simulate.run(p, jnp.asarray(dt, jnp.result_type(float)), options)
     per = with_objective(per, options.metrics, options.n_steps * jnp.asarray(dt, jnp.result_type(float)))
     return {**per, "trajectory": trajectory} if trajectory is not None else per
 
 
-def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions) -> dict:
-    """One gain set on every scenario (leading axis C, with windows of the same axis) and every seed (S,): dict of (C, S)."""
+def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
+                   draws=None) -> dict:
+    """One gain set on every scenario (leading axis C, with windows of the same axis) and every seed (S,): dict of (C, S).
+    ``draws``: a robust job's ``tuning.uncertainty.Draws`` (seed s flies its drawn vehicle and inputs), or None."""
     seeds = jnp.asarray(seeds)
     C = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     S = seeds.shape[0]
     per_scenario = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), tree)
-    flat = flat_rollouts(broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), jnp.tile(seeds, C),
-                         vehicle, model, dt, options)
+    flat_seeds = jnp.tile(seeds, C)
+    perturbation = None
+    if draws is not None:
+        from tuning.uncertainty import pick
+
+        perturbation = pick(draws, jnp.repeat(jnp.arange(C), S), flat_seeds)
+    flat = flat_rollouts(broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), flat_seeds,
+                         vehicle, model, dt, options, perturbation)
     return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (C, S) + x.shape[1:]), flat)
 
 
-def batch_loss(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt, options: SimulationOptions):
+def batch_loss(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt, options: SimulationOptions,
+               draws=None):
     """The tuning loss: sum over scenarios of weight x (mean or CVaR over seeds of J_r); returns (loss, per-rollout dict)."""
-    per = batch_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options)
+    per = batch_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options, draws)
     per_scenario = aggregate(per["objective"], options.metrics.cvar_fraction)
     return jnp.sum(jnp.asarray(scenario_weights) * per_scenario), per
 
 
 def loss_options(n_steps: int, controller, terms: LossTerms, *, rotor_chain: bool, gradient: str = "forward",
                  segment: int = 0, save_every: int = 0, integrator: str = "rk4",
-                 divergence_position_error: float = DIVERGENCE_POSITION_ERROR) -> SimulationOptions:
+                 divergence_position_error: float = DIVERGENCE_POSITION_ERROR, effects=None) -> SimulationOptions:
     """``SimulationOptions`` of a tuning rollout: the loss's metric set, the rotor chain compiled in
-    where the vehicle's rotor limits must act, reverse mode prepared when the gradient asks for it."""
+    where the vehicle's rotor limits must act (on top of ``effects``, a robust job's
+    ``EffectOptions``), reverse mode prepared when the gradient asks for it."""
     from quadjax.effects import EffectOptions
 
     if gradient not in GRADIENT_MODES:
         raise ValueError(f"gradient must be one of {GRADIENT_MODES}, got {gradient!r}")
+    effects = EffectOptions() if effects is None else effects
+    effects = dataclasses.replace(effects, rotors=effects.rotors or rotor_chain)
     return SimulationOptions(n_steps=n_steps, save_every=save_every, integrator=integrator, controller=controller,
-                             effects=EffectOptions(rotors=rotor_chain), metrics=terms,
+                             effects=effects, metrics=terms,
                              reverse_mode=gradient == "reverse", segment=segment,
                              divergence_position_error=divergence_position_error)

@@ -163,23 +163,28 @@ class PopulationProblem:
     def __init__(self, cfg: TuningConfig, problem: Problem | None = None):
         self.cfg, self.problem = cfg, problem or Problem(cfg)
         self.K = cfg.optimizer.population
-        self.value_and_grad = jax.jit(self._value_and_grad)
-        self.evaluate = jax.jit(self._evaluate)
+        self.value_and_grad = self.problem._with_draws(jax.jit(self._value_and_grad))
+        self.evaluate = self.problem._with_draws(jax.jit(self._evaluate))
 
-    def _losses(self, U, slots: Slots, options, vehicle):
+    def _losses(self, U, slots: Slots, options, vehicle, draws):
         p, cfg = self.problem, self.cfg
         gains = jax.vmap(lambda u: cfg.spec.to_gains(u, p.base))(U[slots.member])
         pick = lambda tree: jax.tree_util.tree_map(lambda x: x[slots.scenario], tree)
-        per = flat_rollouts(gains, pick(p.scenarios), pick(p.windows), slots.seeds, vehicle, p.model, p.dt, options)
+        perturbation = None
+        if draws is not None:
+            from tuning.uncertainty import pick as pick_draws
+
+            perturbation = pick_draws(draws, slots.scenario, slots.seeds)
+        per = flat_rollouts(gains, pick(p.scenarios), pick(p.windows), slots.seeds, vehicle, p.model, p.dt, options, perturbation)
         losses = member_losses(per["objective"], slots.member, slots.scenario, slots.mask, self.K, p.weights,
                                cfg.terms.cvar_fraction)
         diverged = jax.ops.segment_sum((per["diverged"] & slots.mask).astype(jnp.int32), slots.member, self.K)
         return losses, diverged
 
-    def _value_and_grad(self, U, slots: Slots):
+    def _value_and_grad(self, U, slots: Slots, draws):
         """(losses (K,), diverged counts (K,)), gradients (K, P)."""
         p = self.problem
-        f = lambda V: self._losses(V, slots, p.grad_options, p.train_vehicle)
+        f = lambda V: self._losses(V, slots, p.grad_options, p.train_vehicle, draws)
         if self.cfg.gradient == "reverse":
             total = lambda V: (lambda out: (jnp.sum(out[0]), out))(f(V))
             (_, out), grad = jax.value_and_grad(total, has_aux=True)(U)
@@ -190,8 +195,8 @@ class PopulationProblem:
         losses, tangents, diverged = jax.vmap(one, out_axes=(None, 0, None))(jnp.arange(P))
         return (losses, diverged), tangents.T
 
-    def _evaluate(self, U, slots: Slots):
-        return self._losses(U, slots, self.problem.eval_options, self.problem.vehicle)
+    def _evaluate(self, U, slots: Slots, draws):
+        return self._losses(U, slots, self.problem.eval_options, self.problem.vehicle, draws)
 
 
 # --- state, checkpoints ----------------------------------------------------------------------------

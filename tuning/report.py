@@ -139,6 +139,26 @@ def summarise(entry: dict) -> dict:
     }
 
 
+UNCERTAIN_MODEL = "limits + uncertainty"
+
+
+def uncertain_rows(cfg: TuningConfig, u) -> list:
+    """A robust job's initial and tuned gains under its own draws (``tuning.uncertainty``: seed s
+    flies trial s) on every test seed, within the limits, at the training horizon: report rows."""
+    from tuning.job import Problem
+
+    problem = Problem(cfg)
+    test = jnp.asarray(cfg.test_seeds, jnp.uint32)
+    U = jnp.stack([jnp.asarray(cfg.spec.initial()), jnp.asarray(u)])
+    _, per = problem.evaluate_many(U, jnp.broadcast_to(test, (2, test.shape[0])))
+    per = {k: np.asarray(v) for k, v in per.items() if k != "trajectory"}
+    rows = []
+    for i, label in enumerate(("initial", "tuned")):
+        for c, s in enumerate(cfg.scenario_names):
+            rows.append({"gains": label, "model": UNCERTAIN_MODEL, "scenario": s, **summarise({k: v[i, c] for k, v in per.items()})})
+    return rows
+
+
 def _fmt(x, digits=3) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "-"
@@ -221,6 +241,8 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
     for model, results in (("limits", limited), ("paper model", paper)):
         for (label, s), entry in sorted(results.items()):
             rows.append({"gains": label, "model": model, "scenario": s, **summarise(entry)})
+    if cfg.random_inputs is not None:
+        rows += uncertain_rows(cfg, result.u)
     eval_seconds = time.perf_counter() - started
 
     # Figures.
@@ -341,6 +363,10 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
         lines.append(f"| {r['scenario']} | {r['gains']} | {r['model']} | {r['seeds']} | {r['diverged']} ({100 * r['diverged_upper95']:.1f} %) | "
                      f"{_fmt(r['mse_x'])} | {_fmt(r['mse_x_p95'])} | {_fmt(r['mse_y'])} | {_fmt(r['mse_z'])} | {_fmt(r['max_error_x'])} | "
                      f"{r['peak_command_speed']:.0f} | {100 * r['saturated_fraction']:.3g} | {_fmt(r['peak_tilt'])} |")
+    if cfg.random_inputs is not None:
+        lines += ["", f"'{UNCERTAIN_MODEL}': the job's own random inputs (tuning/uncertainty.py; seed s flies trial s of the draw "
+                  f"with sampling.seed = {cfg.random_inputs.seed}) within the limits, on every test seed, over the training horizon "
+                  f"({cfg.horizon:g} s); 'initial' is the job's initial gains. The other rows fly the nominal vehicle."]
     lines += ["", f"Evaluation took {eval_seconds:.0f} s.", "", "## Figures", ""]
     for f in figures[1:]:
         lines.append(f"![{Path(f).stem}]({Path(f).name})")

@@ -36,13 +36,14 @@ Everything runs through ``quadjax.engine``: chunked, sharded, resumable, same se
 
 from quadjax.montecarlo.sampling import (  # noqa: F401
     DISTRIBUTIONS, TRUNCATION, UNCERTAIN, PART_FIELDS, Random, _stream, unit_uniform, truncated_normal,
-    truncated_normal_std, _is_number, read_random, Spread, _max_spread, _check_spread, Trials, trial_seeds, _level,
+    truncated_normal_std, _is_number, read_random, Spread, _max_spread, _check_spread, Trials, trial_seeds, draw_level,
     _NEUTRAL, draw_trials,
 )
 from quadjax.montecarlo.spec import (  # noqa: F401
     KINDS, INTENSITIES, METRICS, MAX_LEVELS, STUDY_KEYS, NOT_HASHED, SENSOR_KEYS, WindSpec, SensorSpec,
     ActuatorSpec, FailureRule, Study, _parse_uncertainty, _parse_parts, _parse_wind, _hold_steps, _parse_sensors,
-    _parse_actuators, _parse_failure, _parse_levels, parse_study, load_study,
+    _parse_actuators, _parse_failure, _parse_levels, parse_study, load_study, RandomInputs, parse_random_inputs,
+    random_effect_options,
 )
 from quadjax.montecarlo.analysis import (  # noqa: F401
     STATISTICS, Z95, wilson_interval, tail_statistics, half_failure_intensity, Analysis, analyse, envelope,

@@ -183,8 +183,10 @@ def trial_seeds(seed: int, n: int) -> np.ndarray:
     return ((np.uint64(seed) * np.uint64(0x9E3779B1) + np.arange(n, dtype=np.uint64)) % np.uint64(2**32)).astype(np.uint32)
 
 
-def _level(study: Study, value: float, scen: Scenario) -> dict:
-    """The trial inputs at one intensity (NaN: the study's own settings)."""
+def draw_level(study: Study, value: float, scen: Scenario) -> dict:
+    """The trial inputs at one intensity (NaN: the study's own settings). ``study`` is a ``Study``
+    or a ``spec.RandomInputs`` (the attributes trials, seed, uncertainty, initial, parts, wind,
+    sensors, actuators and intensity are read)."""
     T, seed = study.trials, study.seed
     columns = {}
 
@@ -277,7 +279,7 @@ _NEUTRAL = {  # NumPy twin of ``effects.no_effects`` (no JAX op at parse or draw
 def draw_trials(study: Study) -> Trials:
     """Draw every trial of every intensity level (NumPy only; deterministic in the study seed)."""
     scen = load_scenario(study.scenario).scenario
-    levels = [_level(study, v, scen) for v in study.levels]
+    levels = [draw_level(study, v, scen) for v in study.levels]
     stack = lambda get: np.stack([get(lv) for lv in levels])
     vehicles = Vehicle(**{f: stack(lambda lv, f=f: lv["vehicle"][f]) for f in Vehicle._fields})
     disturbance = Disturbance(**{f: stack(lambda lv, f=f: lv["disturbance"][f]) for f in Disturbance._fields})

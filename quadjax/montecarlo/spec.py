@@ -300,6 +300,67 @@ def _parse_levels(table: dict, spreads: tuple) -> tuple[str, tuple]:
     return parameter, tuple(sorted(levels))
 
 
+def _check_wind_resolved(spec: WindSpec, w20: float, dt: float) -> None:
+    """The fastest Dryden filter must be resolved by the step (at the strongest wind, W20 in m/s)."""
+    speed = wind.mean_wind_speed(spec.altitude, w20) if spec.mean_speed is None else spec.mean_speed.high
+    shortest = float(np.min(wind.time_constants(wind.dryden_parameters(spec.altitude, w20).scale, speed)))
+    if shortest < 10 * dt:
+        raise ConfigError(f"wind: the fastest Dryden filter (T = L / V = {shortest:.3g} s) is under 10 dt; lower wind.mean_speed or raise wind.altitude")
+
+
+def random_effect_options(spreads: tuple, wind_spec: WindSpec | None, sensors: SensorSpec | None, actuators: ActuatorSpec | None,
+                          intensity: str | None = None, levels: tuple = (math.nan,)) -> EffectOptions:
+    """The effects a study's (or a robust tuning job's) random inputs need compiled in."""
+    uncertain = [n for n, s in spreads if s.percent > 0 or intensity == "spread"] or (list(UNCERTAIN) if intensity == "spread" else [])
+    return EffectOptions(
+        wind=wind_spec is not None,
+        rotors=actuators is not None or bool({"thrust_coefficient", "drag_coefficient"} & set(uncertain)),
+        motor_lag=bool(actuators and actuators.motor_time_constant > 0),
+        sensors=sensors is not None,
+        max_delay=int(max(levels)) if intensity == "delay" else (sensors.delay if sensors else 0),
+        wind_hold=wind_spec.hold if wind_spec else 10,
+        sensor_hold=sensors.hold if sensors else 1,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class RandomInputs:
+    """What is drawn per trial, without a study around it: the blocks ``[uncertainty]``,
+    ``[[disturbance]]``, ``[wind]`` and ``[sensors]`` as a study reads them, and the draw seed
+    (``sampling.seed``). ``trials`` draws are made (trial t = index t, as in a study of that
+    size); ``sampling.draw_level`` reads the same attributes from a ``Study``."""
+
+    seed: int
+    trials: int
+    uncertainty: tuple
+    initial: tuple
+    parts: tuple
+    wind: WindSpec | None
+    sensors: SensorSpec | None
+    actuators: ActuatorSpec | None = None
+    intensity: str | None = None
+
+    @property
+    def effect_options(self) -> EffectOptions:
+        return random_effect_options(self.uncertainty, self.wind, self.sensors, self.actuators)
+
+
+RANDOM_BLOCKS = ("uncertainty", "disturbance", "wind", "sensors")
+
+
+def parse_random_inputs(table: dict, dt: float, seed: int, trials: int) -> RandomInputs | None:
+    """The random-input blocks of a config that is not a study (a robust tuning job), read by the
+    study's own readers; None if it has none of them."""
+    if not any(k in table for k in RANDOM_BLOCKS):
+        return None
+    spreads, initial = _parse_uncertainty(table.get("uncertainty", {}))
+    wind_spec = _parse_wind(table["wind"], dt) if "wind" in table else None
+    if wind_spec is not None:
+        _check_wind_resolved(wind_spec, wind_spec.w20, dt)
+    return RandomInputs(seed, trials, spreads, initial, _parse_parts(table.get("disturbance", [])), wind_spec,
+                        _parse_sensors(table["sensors"], dt) if "sensors" in table else None)
+
+
 def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | None = None, name: str = "study") -> Study:
     """Validate a study config (nothing is traced or compiled here); sized before any trial is drawn."""
     check_top(table, STUDY_KEYS, "study", required=("controller", "scenario"))
@@ -347,23 +408,10 @@ def parse_study(table: dict, base_dir: Path = Path("."), max_rollouts: int | Non
     else:
         check_size(len(controllers) * trials, memory, f"controllers x sampling.trials = {len(controllers)} x {trials:,}")
 
-    if wind_spec is not None:  # the fastest Dryden filter must be resolved by the step
-        top = max(levels) * wind.KNOT if intensity == "wind" else wind_spec.w20
-        speed = wind.mean_wind_speed(wind_spec.altitude, top) if wind_spec.mean_speed is None else wind_spec.mean_speed.high
-        shortest = float(np.min(wind.time_constants(wind.dryden_parameters(wind_spec.altitude, top).scale, speed)))
-        if shortest < 10 * dt:
-            raise ConfigError(f"wind: the fastest Dryden filter (T = L / V = {shortest:.3g} s) is under 10 dt; lower wind.mean_speed or raise wind.altitude")
+    if wind_spec is not None:
+        _check_wind_resolved(wind_spec, max(levels) * wind.KNOT if intensity == "wind" else wind_spec.w20, dt)
 
-    uncertain = [n for n, s in spreads if s.percent > 0 or intensity == "spread"] or (list(UNCERTAIN) if intensity == "spread" else [])
-    effect_options = EffectOptions(
-        wind=wind_spec is not None,
-        rotors=actuators is not None or bool({"thrust_coefficient", "drag_coefficient"} & set(uncertain)),
-        motor_lag=bool(actuators and actuators.motor_time_constant > 0),
-        sensors=sensors is not None,
-        max_delay=int(max(levels)) if intensity == "delay" else (sensors.delay if sensors else 0),
-        wind_hold=wind_spec.hold if wind_spec else 10,
-        sensor_hold=sensors.hold if sensors else 1,
-    )
+    effect_options = random_effect_options(spreads, wind_spec, sensors, actuators, intensity, levels)
 
     output_dir = parse_output(table, f"out/montecarlo/{name}")
     plots = check_keys(table.get("plots", {}), ("ecdf", "envelope_points"), "plots")
