@@ -48,6 +48,8 @@ CASES = {
     "delta is not tunable": (lambda t: t["parameters"].update({"delta": {"bounds": [0.01, 1.0]}}), "parameters.delta"),
     "bounds exclude the initial value": (lambda t: t["parameters"]["gamma"].update({"bounds": [60.0, 500.0]}), "parameters.gamma.bounds"),
     "bounds reversed": (lambda t: t["parameters"]["k"].update({"bounds": [10.0, 1.0]}), "parameters.k.bounds"),
+    "bounds beyond float32": (lambda t: t["parameters"]["k"].update({"bounds": [0.1, 1e39]}), "parameters.k.bounds must be [low, high] (two finite numbers within float32"),
+    "init beyond float32": (lambda t: t["parameters"]["k"].update({"init": 1e39}), "parameters.k.init"),
     "log transform at zero": (lambda t: t["parameters"]["epsilon"].update({"transform": "log"}), "parameters.epsilon.bounds"),
     "learning rate zero": (lambda t: t["optimizer"].update({"learning_rate": 0.0}), "optimizer.learning_rate"),
     "learning rate negative": (lambda t: t["optimizer"].update({"learning_rate": -0.1}), "optimizer.learning_rate"),
