@@ -104,7 +104,10 @@ def size_line(n_rollouts: int, values_per_rollout: int, table_cells_per_rollout:
 
 
 def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, save_every: int = 0, n_steps: int = 0) -> int:
-    """Largest chunk (a multiple of the device count) whose estimated memory fits the budget."""
+    """Rollouts per chunk: the fewest chunks whose estimated memory fits the budget, as equal as
+    one compiled shape allows (a multiple of the device count), so that the padded last chunk
+    computes as few extra rollouts as possible (30,000 rollouts within room for 22,017 run as
+    2 chunks of 15,000, not 22,017 and a second 22,017 of which 14,034 are padding)."""
     per_rollout = BYTES_PER_ROLLOUT + (4 * 40 * (n_steps // save_every) if save_every else 0)
     fit = int(memory_budget_mb * 2**20 // per_rollout)
     if fit < 1:
@@ -112,8 +115,9 @@ def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, sav
             f"memory.budget_mb ({memory_budget_mb}) is too small for one rollout "
             f"(about {per_rollout / 2**20:.2f} MB each); allowed: >= {math.ceil(per_rollout / 2**20 * 100) / 100}"
         )
-    size = max(min(fit, n_rollouts), 1)
-    return max(size // n_devices, 1) * n_devices
+    fit = max(fit // n_devices, 1) * n_devices
+    chunks = math.ceil(max(n_rollouts, 1) / fit)
+    return math.ceil(math.ceil(max(n_rollouts, 1) / chunks) / n_devices) * n_devices
 
 
 def initialize_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None) -> None:

@@ -2,8 +2,8 @@
 
 Everything here runs in subprocesses: ``--xla_force_host_platform_device_count`` must be set
 before JAX starts, and ``jax.distributed.initialize`` must come before any computation. The
-sweep is 12 rollouts of 0.2 s in chunks of 8 (2 chunks, the second padded), so that two
-processes get one chunk each and two devices get 4 rollouts each. The comparison is exact
+sweep is 12 rollouts of 0.2 s in 2 chunks of 6 (room for 8; the engine balances the chunks), so
+that two processes get one chunk each and two devices get 3 rollouts each. The comparison is exact
 (identical bytes of every table, identical arrays in every chunk file): a rollout's arithmetic
 is the same whichever device or process runs it. (``assert_same_results`` takes an rtol should a
 future partitioned program round differently.) The subprocesses share a persistent
@@ -87,7 +87,7 @@ def setup(tmp_path_factory):
     reference = tmp / "reference"
     code, out, err = communicate(sweep_process([config, "--out", reference], env))
     assert code == 0, err[-3000:]
-    assert "12 rollouts in 2 chunks of 8 over 1 device(s)" in err
+    assert "12 rollouts in 2 chunks of 6 over 1 device(s)" in err
     return config, env, reference
 
 
@@ -157,8 +157,8 @@ def test_sharded_over_two_devices_equals_one_device(setup, tmp_path):
     assert code == 0, err[-3000:]
     report = json.loads(out.strip().splitlines()[-1])
     assert report["code"] == 0 and report["devices"] == 2
-    # Both chunks ran with the batch axis split over the two devices, 4 rollouts each.
-    assert report["calls"] == [{"inputs": 2, "outputs": 2, "per_device": [4, 4]}] * 2
+    # Both chunks ran with the batch axis split over the two devices, 3 rollouts each.
+    assert report["calls"] == [{"inputs": 2, "outputs": 2, "per_device": [3, 3]}] * 2
     # Exact: each device runs the same per-rollout arithmetic on its half of the batch.
     assert_same_results(tmp_path / "out", reference)
 
@@ -178,8 +178,8 @@ def test_two_processes_on_localhost_equal_one_process(setup, tmp_path):
     (code0, out0, err0), (code1, out1, err1) = results
     assert code0 == 0, err0[-3000:]
     assert code1 == 0, err1[-3000:]
-    assert "process 0/2; 0 chunk(s) already done" in err0 and "8/8 rollouts" in err0  # chunk 0
-    assert "process 1/2; 0 chunk(s) already done" in err1 and "4/4 rollouts" in err1  # chunk 1
+    assert "process 0/2; 0 chunk(s) already done" in err0 and "6/6 rollouts" in err0  # chunk 0
+    assert "process 1/2; 0 chunk(s) already done" in err1 and "6/6 rollouts" in err1  # chunk 1
     assert f"wrote {out / 'rollouts.csv'}" in out0 and out1 == ""  # process 0 alone writes the tables
     assert_same_results(out, reference)
 
@@ -214,20 +214,20 @@ def test_bad_distributed_flags_are_one_error_line(setup, tmp_path, flags, fragme
 
 
 def test_resume_on_more_devices_keeps_the_chunks_and_the_table(setup, tmp_path):
-    """A job started on 1 device with an odd chunk size (7) and resumed on 2 devices: the stored
+    """A job started on 1 device with an odd chunk size (3) and resumed on 2 devices: the stored
     chunk size is kept (each chunk padded to a multiple of the device count) and the tables are the
     reference's (rollouts.csv and the rest, byte for byte)."""
     config, env, reference = setup
     odd = tmp_path / "odd.toml"
-    odd.write_text(CONFIG.replace("budget_mb = 0.5", "budget_mb = 0.45"))
+    odd.write_text(CONFIG.replace("budget_mb = 0.5", "budget_mb = 0.2"))
     out = tmp_path / "out"
     code, _, err = communicate(sweep_process([odd, "--out", out], env))
     assert code == 0, err[-3000:]
-    assert "12 rollouts in 2 chunks of 7 over 1 device(s)" in err
-    (out / "chunks" / "chunk_000001.npz").unlink()  # as if killed before the last chunk
+    assert "12 rollouts in 4 chunks of 3 over 1 device(s)" in err
+    (out / "chunks" / "chunk_000003.npz").unlink()  # as if killed before the last chunk
     two = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
     code, _, err = communicate(sweep_process([odd, "--out", out, "--resume"], two))
     assert code == 0, err[-3000:]
-    assert "12 rollouts in 2 chunks of 7 over 2 device(s); 1 chunk(s) already done" in err
+    assert "12 rollouts in 4 chunks of 3 over 2 device(s); 3 chunk(s) already done" in err
     for name in TABLES:
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name

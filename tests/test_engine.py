@@ -120,7 +120,9 @@ def test_chunk_size_from_memory_budget():
     assert chunk_size_for(10_000, 1.0, 1) == per_mb
     assert chunk_size_for(10_000, 1.0, 3) == per_mb // 3 * 3  # a multiple of the device count
     assert chunk_size_for(10, 100.0, 1) == 10  # never more than the job
-    assert chunk_size_for(10, 100.0, 4) == 8
+    assert chunk_size_for(10, 100.0, 4) == 12  # one chunk for 4 devices (2 padded), not 8 and a padded 8
+    assert chunk_size_for(20, 1.0, 1) == 10  # room for 16: two equal chunks, not 16 and a padded 16
+    assert chunk_size_for(30_000, 22_017.5 * engine.BYTES_PER_ROLLOUT / 2**20, 2) == 15_000  # room for 22,017
     assert chunk_size_for(3, 100.0, 4) == 4  # one padded chunk that still fills every device
     with_trajectory = chunk_size_for(10_000, 1.0, 1, save_every=10, n_steps=10_000)
     assert 1 <= with_trajectory < per_mb  # a stored trajectory costs memory too
