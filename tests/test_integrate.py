@@ -22,23 +22,39 @@ def _fit_order(dts, errors):
 
 
 def test_rk4_and_euler_orders_on_a_linear_pytree():
-    """y' = A y for a pytree y = {a, b} with A a rotation plus decay: exact solution known."""
+    """y' = A y for a pytree y = {a, b} with A a rotation plus decay: exact solution known.
+
+    Each integrator runs as one jitted loop whose step count is traced (one compilation for
+    every n), which also records the largest |aux - t_k| over the steps: the aux of the first
+    stage (at the step's start) must come back with the new state.
+    """
     with jax.enable_x64(True):
         rate, spin = -0.3, 2.0
         field = lambda t, y: ({"a": rate * y["a"] - spin * y["b"], "b": spin * y["a"] + rate * y["b"]}, t)
         exact = lambda t: np.exp(rate * t) * np.array([np.cos(spin * t), np.sin(spin * t)])
 
-        def solve(step_fn, n):
-            dt = 1.0 / n
-            y = {"a": jnp.asarray(1.0), "b": jnp.asarray(0.0)}
-            for k in range(n):
-                y, aux = step_fn(field, k * dt, y, dt)
-                assert aux == k * dt  # the aux of the first stage (at the step's start) comes back
-            return np.array([y["a"], y["b"]])
+        def solver(step_fn):
+            @jax.jit
+            def solve(n):
+                dt = 1.0 / n
+
+                def body(k, carry):
+                    y, worst = carry
+                    y, aux = step_fn(field, k * dt, y, dt)
+                    return y, jnp.maximum(worst, jnp.abs(aux - k * dt))
+
+                y0 = {"a": jnp.asarray(1.0), "b": jnp.asarray(0.0)}
+                y, worst = jax.lax.fori_loop(0, n, body, (y0, jnp.asarray(0.0)))
+                return jnp.stack([y["a"], y["b"]]), worst
+
+            return solve
 
         for step_fn, expected in ((rk4_step, 4.0), (euler_step, 1.0)):
             ns = (10, 20, 40, 80)
-            errors = [np.max(np.abs(solve(step_fn, n) - exact(1.0))) for n in ns]
+            solve = solver(step_fn)
+            finals, worst = zip(*(solve(n) for n in ns))
+            assert max(float(w) for w in worst) == 0.0  # aux is t_k, exactly
+            errors = [np.max(np.abs(np.asarray(y) - exact(1.0))) for y in finals]
             assert abs(_fit_order(1.0 / np.array(ns), errors) - expected) < 0.15
 
 

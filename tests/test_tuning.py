@@ -53,28 +53,50 @@ def test_mse_equals_simulate():
     assert float(np.max(per["peak_command_speed"])) > 2711.0 and float(np.max(per["saturated_fraction"])) > 0
 
 
-def test_gradient_matches_central_differences(x64):
-    """Forward mode and reverse mode through checkpointed segments agree with central finite
-    differences of the same loss (float64, 0.3 s of hover_d6 with noise, three gains: a tied
-    log gain, a linear one and an attitude gain; rotor limits as a penalty, tilt penalty on)."""
+def _central_difference_check(modes):
+    """Gradients of the tiny job's loss in the given (mode, segment) pairs against central finite
+    differences of the same loss (float64, 0.3 s of hover_d6 with noise, three gains: a tied log
+    gain, a linear one and an attitude gain; rotor limits as a penalty, tilt penalty on). The loss
+    for the differences is the forward-mode program's primal output (the loss itself, its tangents
+    aside): no further program to compile. Returns {mode: (value, gradient)}."""
     cfg = parse_tuning(tiny_table(), "fd")
     u0 = cfg.spec.initial() + jnp.asarray([0.2, 0.3, -0.1])  # away from the bounds, epsilon > 0
     seeds = jnp.asarray([0, 1], dtype=jnp.uint32)
-    grads, values, problems = {}, {}, {}
-    for mode, segment in (("forward", 0), ("reverse", 50)):
+    results, problems = {}, {}
+    for mode, segment in (("forward", 0), *modes):
         problems[mode] = Problem(dataclasses.replace(cfg, gradient=mode, segment=segment))
         (value, _), grad = problems[mode].value_and_grad(u0, seeds)
-        grads[(mode, segment)], values[mode] = np.asarray(grad), float(value)
-    # The loss for the differences is the forward-mode program's primal output (the loss itself,
-    # its tangents aside): no third program to compile. The reverse program's value must match it.
+        results[mode] = (float(value), np.asarray(grad))
     loss = lambda u: problems["forward"].value_and_grad(u, seeds)[0][0]
-    assert abs(values["reverse"] - values["forward"]) < 1e-12 * max(1.0, abs(values["forward"]))
     h = 1e-6
     fd = np.asarray([(float(loss(u0.at[i].add(h))) - float(loss(u0.at[i].add(-h)))) / (2 * h) for i in range(u0.shape[0])])
     assert np.all(np.abs(fd) > 0), fd
-    for key, grad in grads.items():
-        np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)), err_msg=str(key))
-    np.testing.assert_allclose(grads[("reverse", 50)], grads[("forward", 0)], rtol=1e-9)
+    for mode, (_, grad) in results.items():
+        np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-9 * np.max(np.abs(fd)), err_msg=mode)
+    return results
+
+
+def test_gradient_matches_central_differences(x64):
+    """Forward mode (the tuner's default) agrees with central finite differences of the same loss
+    (float64; see ``_central_difference_check``).
+
+    Reverse mode through checkpointed segments against the same differences is
+    ``test_reverse_gradient_matches_central_differences`` under ``-m slow`` (its float64 program
+    alone costs ~25 s to compile). Its smaller counterpart in the default run is
+    ``test_tuning_nan.py::test_reverse_mode_equals_forward_mode``: reverse mode through checkpointed
+    segments equal to forward mode in float32, value and derivative.
+    """
+    _central_difference_check(())
+
+
+@pytest.mark.slow
+def test_reverse_gradient_matches_central_differences(x64):
+    """Reverse mode through checkpointed segments agrees with central finite differences, and with
+    forward mode (value to 1e-12, gradient to 1e-9), in float64."""
+    results = _central_difference_check((("reverse", 50),))
+    (forward_value, forward_grad), (reverse_value, reverse_grad) = results["forward"], results["reverse"]
+    assert abs(reverse_value - forward_value) < 1e-12 * max(1.0, abs(forward_value))
+    np.testing.assert_allclose(reverse_grad, forward_grad, rtol=1e-9)
 
 
 def test_cvar_is_the_mean_of_the_worst_seeds():

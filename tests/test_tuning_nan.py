@@ -16,32 +16,48 @@ from quadjax.config import load_preset, load_scenario
 from tuning.loss import LossTerms, LossWindows, flat_rollouts, loss_options
 
 
-def _diverging_rollout_derivatives():
-    """(forward value, tangent, outputs), (reverse value, outputs), gradient of the objective of a
-    rollout that diverges (frozen by jnp.where), with respect to a scale on the reaching gains k."""
+LIMITS = (0.0, 2474.0)  # rad/s: thrust-to-weight 2.5, Table II diverges
+
+
+def _derivative_programs():
+    """Jitted (forward, reverse) derivatives of the objective of one hover_d1 rollout (1 s, the
+    rotor chain compiled in) with respect to a scale on the reaching gains k, each a function of
+    (scale, simulated vehicle): the vehicle is traced, so the same two programs fly it within
+    ``LIMITS`` (Table II diverges; frozen by jnp.where) and with rotors that never saturate.
+
+    forward(s, v) -> (value, tangent, outputs); reverse(s, v) -> ((value, outputs), gradient).
+    """
     gains = load_preset("IAIBSMC", "hover")
     sc = load_scenario("hover_d1").scenario
-    limits = (0.0, 2474.0)  # rad/s: thrust-to-weight 2.5, Table II diverges
-    vehicle = q.PAPER_VEHICLE.with_rotor_limits(*limits)
     windows = LossWindows(jnp.asarray([0.1, 1.0]), jnp.asarray([0.1, 1.0]))
     one = lambda tree: jax.tree_util.tree_map(lambda x: jnp.asarray(x)[None], tree)
 
-    def objective(scale, options):
+    def objective(scale, vehicle, options):
         g = gains._replace(k=gains.k * scale)
         out = flat_rollouts(one(g), one(sc), one(windows), jnp.asarray([0]), vehicle, q.PAPER_VEHICLE, 1e-3, options)
         out = jax.tree_util.tree_map(lambda x: x[0], out)
         return out["objective"], out
 
-    terms = LossTerms(actuator_weight=1.0, rotor_speed_bounds=limits)
+    terms = LossTerms(actuator_weight=1.0, rotor_speed_bounds=LIMITS)
     forward = loss_options(1000, q.ControllerOptions(), terms, rotor_chain=True)
     reverse = loss_options(1000, q.ControllerOptions(), terms, rotor_chain=True, gradient="reverse", segment=100)
     one_ = jnp.asarray(1.0)
-    value, tangent, out = jax.jit(lambda s: jax.jvp(lambda s: objective(s, forward), (s,), (one_,), has_aux=True))(one_)
-    (value_r, out_r), grad = jax.jit(jax.value_and_grad(lambda s: objective(s, reverse), has_aux=True))(one_)
-    return (value, tangent, out), (value_r, out_r), grad
+    fwd = jax.jit(lambda s, v: jax.jvp(lambda s: objective(s, v, forward), (s,), (one_,), has_aux=True))
+    rev = jax.jit(jax.value_and_grad(lambda s, v: objective(s, v, reverse), has_aux=True))
+    return fwd, rev
 
 
-def test_diverging_rollout_has_a_finite_gradient():
+def _vehicle(limits):
+    return q.PAPER_VEHICLE.with_rotor_limits(*limits)
+
+
+@pytest.fixture(scope="module")
+def programs():
+    """The two float32 programs, compiled once for the tests below."""
+    return _derivative_programs()
+
+
+def test_diverging_rollout_has_a_finite_gradient(programs):
     """A rollout that diverges (frozen by jnp.where) must not leak NaN into the gradient, in either
     mode, in float32 (the precision ``tune`` runs in).
 
@@ -49,13 +65,41 @@ def test_diverging_rollout_has_a_finite_gradient():
     rollout) is ``test_diverging_rollout_float64_modes_agree`` under ``-m slow``: its two float64
     programs cost as much to compile as these two (the checkpointed reverse program alone ~70 s
     of CPU). Its smaller counterpart in the default run is this test (finiteness, both modes) and
-    ``test_tuning.py::test_gradient_matches_central_differences`` (float64 forward and reverse
-    values and gradients agreeing, on a rollout that does not diverge).
+    ``test_reverse_mode_equals_forward_mode`` below (the same two programs agreeing on a rollout
+    that does not diverge).
     """
-    (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
+    fwd, rev = programs
+    one, vehicle = jnp.asarray(1.0), _vehicle(LIMITS)
+    value, tangent, out = fwd(one, vehicle)
+    (value_r, out_r), grad = rev(one, vehicle)
     assert bool(out["diverged"]) and 0.5 < float(out["divergence_time"]) < 1.0, "the test needs a diverging rollout"
     assert np.isfinite(float(value)) and np.isfinite(float(tangent)), "forward mode"
     assert bool(out_r["diverged"]) and np.isfinite(float(grad)), "reverse mode"
+
+
+def test_reverse_mode_equals_forward_mode(programs):
+    """Reverse mode through checkpointed segments (segment = 100 of 1000 steps, the cotangent
+    guard of ``finite_cotangent`` in every step) gives forward mode's value and derivative, in
+    float32, on the same compiled programs with rotors that never saturate (reversible, no upper
+    bound in reach: no divergence).
+
+    This is the default run's check of the reverse-mode tuning gradient;
+    ``test_tuning.py::test_reverse_gradient_matches_central_differences`` (``-m slow``) checks it
+    against finite differences in float64, and ``test_gradients.py`` checks plain-scan reverse
+    mode against finite differences on every gain. Measured: the values agree to 2e-6 and 7e-8
+    relative, the derivatives (-0.562 and +0.262 at the two scales: a sign change between them)
+    to 1.3e-3 and 4.6e-4, float32 rounding accumulated over 1000 steps of the stiff loop (the
+    200 rad/s command filter, the switching term); in float64 they agree to 1e-9 (the slow test).
+    """
+    fwd, rev = programs
+    for scale in (1.0, 1.5):
+        s, vehicle = jnp.asarray(scale), _vehicle((-1.0, 1e5))  # a negative minimum: no lower bound
+        value, tangent, out = fwd(s, vehicle)
+        (value_r, out_r), grad = rev(s, vehicle)
+        assert not bool(out["diverged"]) and not bool(out_r["diverged"])
+        assert abs(float(tangent)) > 0, "the objective must depend on k"
+        assert float(value_r) == pytest.approx(float(value), rel=1e-4)
+        assert float(grad) == pytest.approx(float(tangent), rel=5e-3)
 
 
 @pytest.mark.slow
@@ -69,7 +113,10 @@ def test_diverging_rollout_float64_modes_agree():
     where that is far below the bound.
     """
     with jax.enable_x64(True):
-        (value, tangent, out), (value_r, out_r), grad = _diverging_rollout_derivatives()
+        fwd, rev = _derivative_programs()
+        one, vehicle = jnp.asarray(1.0), _vehicle(LIMITS)
+        value, tangent, out = fwd(one, vehicle)
+        (value_r, out_r), grad = rev(one, vehicle)
     assert bool(out["diverged"]) and bool(out_r["diverged"]), "float64: the test needs a diverging rollout"
     assert np.isfinite(float(tangent)) and np.isfinite(float(grad)), "float64"
     assert float(value_r) == pytest.approx(float(value), rel=1e-3)

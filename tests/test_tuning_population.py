@@ -29,7 +29,7 @@ SEEDS = {"validation": {"first": 100, "count": 8}}
 def pop():
     # hover_d1 has no noise: training and validation seeds see the same loss, so the descent is visible
     # on validation after 4 steps (with d6's noise 4 steps of a 0.3 s job move less than seed-to-seed spread).
-    table = tiny_table(optimizer=POP, seeds=SEEDS, scenario=["hover_d1"],
+    table = tiny_table(optimizer=POP, seeds=SEEDS, scenario=["hover_d1"], limits={"tilt_deg": 45.0},
                        loss={"scenario_weights": {"hover_d1": 1.0}, "train_saturation": True})
     cfg = parse_tuning(table, "tiny_pop")
     return cfg, PopulationProblem(cfg)  # compiled once for the module
@@ -137,7 +137,7 @@ def test_population_resume_equals_an_uninterrupted_run(pop, tmp_path):
 def test_baselines_are_reproducible_and_count_their_rollouts(method, tmp_path):
     if method == "cmaes":
         pytest.importorskip("evosax")
-    cfg = parse_tuning(tiny_table(optimizer={"method": method, "population": 4, "steps": 2, "survivors": 1}, seeds=SEEDS), "tiny")
+    cfg = parse_tuning(tiny_table(optimizer=_search(method, steps=2)), "tiny")
     problem = _shared_problem(cfg)
     computed = []
     original = problem.evaluate_many
@@ -156,7 +156,7 @@ def test_baselines_are_reproducible_and_count_their_rollouts(method, tmp_path):
     np.testing.assert_array_equal(a.u, b.u)
     assert [r["loss"] for r in a.history] == [r["loss"] for r in b.history]
     summary = json.loads((tmp_path / "a" / "selection.json").read_text())
-    assert summary["rollouts_total"] == first == 2 * 4 * cfg.batch + 2 * len(cfg.validation_seeds)
+    assert summary["rollouts_total"] == first == 2 * 4 * cfg.batch + 4 * len(cfg.validation_seeds)  # 4 candidates selected
     assert cfg.spec.within_bounds(jnp.asarray(a.u))
 
 
@@ -164,10 +164,18 @@ def test_cmaes_resume_equals_an_uninterrupted_run(tmp_path):
     """CMA-ES is the default job's method: a job killed between checkpoints resumes from the last
     one (its evosax state, every point tried) and ends where the uninterrupted job ends."""
     pytest.importorskip("evosax")
-    cfg = parse_tuning(tiny_table(optimizer={"method": "cmaes", "population": 4, "steps": 4, "survivors": 1}, seeds=SEEDS), "tiny")
+    cfg = parse_tuning(tiny_table(optimizer=_search("cmaes", steps=4)), "tiny")
     problem = _shared_problem(cfg)  # the shapes of the baselines test above: nothing new to compile
     _, _, lines = _killed_and_resumed(run_search, cfg, problem, tmp_path)
     assert any("resuming" in line and "round 2" in line for line in lines)
+
+
+def _search(method: str, steps: int) -> dict:
+    """A search job of 4 candidates per round on the tiny job's 2 training seeds, ending with 4
+    candidates (2 x survivors) on its 2 validation seeds: the rounds and the selection evaluate
+    the same shape (one compiled program), and it is notebook 03's small job, whose programs the
+    compilation cache then holds."""
+    return {"method": method, "population": 4, "steps": steps, "survivors": 2}
 
 
 _PROBLEMS = {}

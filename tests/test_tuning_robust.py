@@ -97,7 +97,10 @@ def test_report_rows_fly_the_draws_of_the_test_seeds():
     the numbers of ``Problem.evaluate`` on those seeds (the vmapped evaluation equals the single one)."""
     from tuning.report import UNCERTAIN_MODEL, summarise, uncertain_rows
 
-    cfg = parse_tuning(tiny_table(uncertainty={"mass": 10.0, "inertia": 10.0}, sensors={"position_std": 0.0}))
+    # A 45-deg tilt cap: with the tiny job's 60 the rotors saturate for longer and the two programs'
+    # rounding differences grow chaotically (0.4 % seen).
+    cfg = parse_tuning(tiny_table(uncertainty={"mass": 10.0, "inertia": 10.0}, sensors={"position_std": 0.0},
+                                  limits={"tilt_deg": 45.0}))
     u = jnp.asarray(cfg.spec.initial()) * 1.1
     rows = uncertain_rows(cfg, u)
     assert [(r["gains"], r["model"], r["scenario"]) for r in rows] == [

@@ -1,4 +1,6 @@
-"""A tiny tuning job for the tests: hover_d6 over a fraction of a second, two or three gains."""
+"""A tiny tuning job for the tests: the default job (configs/tuning/iaibsmc_hover_d6.toml) on hover_d6
+over a fraction of a second, three gains. Notebook 03 runs the same job at its small size, so that
+its programs are the ones these tests compile (the compilation cache shares them)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,7 @@ TINY = {
     "description": "tiny test job",
     "controller": {"preset": "IAIBSMC", "column": "hover"},
     "scenario": ["hover_d6"],
-    "limits": {"rotor_speed_max": 2711.0, "tilt_deg": 45.0},
+    "limits": {"rotor_speed_max": 2711.0, "tilt_deg": 60.0},
     "integration": {"horizon": 0.3},
     "metrics": {"mse_window": [0.15, 0.3]},
     "parameters": {
