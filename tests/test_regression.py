@@ -25,7 +25,8 @@ ATOL = {"mse_x": 1e-9}
 
 
 def compute() -> dict:
-    run = run_scenarios(controller_gains("hover"), HOVER_GROUPS, horizon=40.0, seeds=1, save_every=0)
+    # save_every = 10 as notebook 01 at its small size: one program for both in the test run.
+    run = run_scenarios(controller_gains("hover"), HOVER_GROUPS, horizon=40.0, seeds=1, save_every=10)
     out = {}
     for i, c in enumerate(run.controllers):
         for j, s in enumerate(run.scenarios):
