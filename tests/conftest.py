@@ -47,14 +47,18 @@ def pytest_unconfigure(config):
 # Units are handed out in collection order, so the modules that take longest (measured with
 # ``--durations``) come first and the many quick ones fill in at the end.
 HEAVY_FIRST = (
-    "test_tuning.py", "test_tuning_nan.py", "test_tuning_job.py", "test_tuning_cli.py", "test_tuning_population.py", "test_simulate.py",
+    "test_tuning_job.py", "test_tuning_cli.py", "test_tuning_robust.py", "test_tuning_population.py", "test_tuning.py", "test_tuning_nan.py", "test_simulate.py",
     "test_gradients.py", "test_numpy_reference.py", "test_distributed.py", "test_regression.py", "test_control.py",
     "test_engine.py", "test_effects.py", "test_montecarlo.py", "test_fs_faults.py", "test_config_kinds.py", "test_integrate.py", "test_sweep.py", "test_plots.py", "test_devices.py", "test_flyaway.py",
 )
 SPLIT = ("test_notebooks.py", "test_cli_errors.py")
-# `quadjax tune` in test_tuning_cli builds the same tiny problem as test_tuning_job (identical
-# programs): run on the same worker after it, the CLI loads them from the compilation cache.
-GROUP = {"test_tuning_cli.py": "test_tuning_job"}
+# The tiny tuning job (tests/tuning_helpers.py) compiles the same programs in these modules (and
+# in notebook 03, which runs first): `quadjax tune` in test_tuning_cli and the nominal evaluation
+# of test_tuning_robust are test_tuning_job's programs, and the search tests of
+# test_tuning_population evaluate test_tuning_job's random-search shape. Run on one worker, one
+# after the other, they load those programs from the compilation cache instead of compiling them
+# at the same time on both workers.
+GROUP = {name: "test_tuning_job" for name in ("test_tuning_cli.py", "test_tuning_robust.py", "test_tuning_population.py")}
 
 
 def pytest_collection_modifyitems(config, items):

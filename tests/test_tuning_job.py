@@ -134,6 +134,8 @@ def test_minibatches_cover_the_training_seeds(tiny):
 
 def test_random_search_counts_its_rollouts(tiny):
     cfg, problem = tiny
-    found = random_search(cfg, n_candidates=4, n_validate=2, problem=problem, chunk=2, log=quiet)
-    assert found["rollouts"] == 4 * cfg.batch + 2 * len(cfg.validation_seeds)
+    # 4 candidates per block and 4 validated: both evaluations have the shape of the search jobs'
+    # rounds in test_tuning_population (4 x 2 seeds), one program that the compilation cache shares.
+    found = random_search(cfg, n_candidates=4, n_validate=4, problem=problem, chunk=4, log=quiet)
+    assert found["rollouts"] == 4 * cfg.batch + 4 * len(cfg.validation_seeds)
     assert cfg.spec.within_bounds(jnp.asarray(found["u"])) and math.isfinite(found["val_loss"])

@@ -20,7 +20,7 @@ from tuning.uncertainty import MAX_ROBUST_SEED
 from tuning_helpers import tiny_table
 
 STUDY = "configs/studies/hover_d6_distribution.toml"
-SEEDS = jnp.asarray([0, 1, 2, 3], jnp.uint32)
+SEEDS = jnp.asarray([0, 1], jnp.uint32)  # the shape of the tiny job's validation: the nominal evaluation is test_tuning_job's program
 
 
 def study_blocks() -> dict:
