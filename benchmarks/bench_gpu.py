@@ -70,7 +70,8 @@ def measure(n: int, steps: int, repeats: int):
     start = time.perf_counter()
     compiled = q.simulate_flat.lower(*args, options=options).compile()
     compile_s = time.perf_counter() - start
-    run = lambda: jax.block_until_ready(compiled(*args))
+    columns = jax.device_put(q.simulate.as_columns(args))  # the arguments as simulate_flat passes them
+    run = lambda: jax.block_until_ready(compiled(*columns))
     run()
     best = min(_timed(run) for _ in range(repeats))
     metrics, _ = run()

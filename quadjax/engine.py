@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from quadjax.errors import ConfigError, FilesystemError
 from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
-from quadjax.simulate import SimulationOptions, Timing, simulate_rollouts
+from quadjax.simulate import SimulationOptions, Timing, as_columns, simulate_rollouts
 
 MANIFEST = "manifest.json"
 # Bytes a rollout needs while its chunk runs, per float of carried state: the carry itself, the four
@@ -283,8 +283,7 @@ def make_runner(job: Job, chunk_size: int):
 
     def run(indices: np.ndarray) -> dict:
         padded = np.concatenate([indices, np.full(batch - len(indices), indices[-1])])
-        inputs = job.make_inputs(padded)
-        inputs = jax.device_put(inputs, sharded)
+        inputs = jax.device_put(as_columns(job.make_inputs(padded)), sharded)  # each component its own array
         if traced is None:
             metrics, _ = simulate_rollouts(*inputs[:5], job.timing, job.options, *inputs[5:])
             extra = {}

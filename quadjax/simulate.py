@@ -35,7 +35,7 @@ from quadjax.disturbances import has_noise, noise_period
 from quadjax.integrate import INTEGRATORS, packing
 from quadjax.params import Vehicle
 from quadjax.rollout import SimulationOptions, Timing, TrajectorySample, make_timing  # noqa: F401  (public names)
-from quadjax.tree import broadcast
+from quadjax.tree import broadcast, plus_tied_zero, tied_zero
 
 # Rollouts simulated together in one time loop. Each step runs a few hundred fused loops over
 # the batch, each reading a few of the ~300 per-rollout arrays of the step; batches of ~1000
@@ -195,7 +195,10 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
         new, saved = finish(carry, cols, proposed, out, disturbance, k)
         return pack(new), saved
 
-    final, saved = ro.scan(step, pack(carry0), options)
+    # The first carry is tied to the gains (``tree.tied_zero``): under jvp or vmap of the whole
+    # rollout (forward-mode gradients, the tuner's candidates) scan's fixed point over the carry
+    # then holds after one pass over the step (a forward-mode gradient traces in half the time).
+    final, saved = ro.scan(step, plus_tied_zero(pack(carry0), tied_zero(columns.gains)), options)
     metrics = _columnwise(lambda c, q: ro.finalize(c, q, dt, options), result=lambda r: r)(unpack(final), columns)
     if saved is not None:
         saved = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 1, 0), saved)  # (T, N, ...) -> (N, T, ...)
@@ -227,6 +230,65 @@ def keys(seeds) -> jax.Array:
 # --- public entry points ------------------------------------------------------------------------
 
 
+class Columns(tuple):
+    """A batched array of shape (N, k, ...) handed to a compiled entry point as its k columns
+    x[:, i], each (N, ...): how ``jit_by_columns`` passes the per-rollout vectors."""
+
+
+jax.tree_util.register_pytree_node(Columns, lambda c: (tuple(c), None), lambda _, columns: Columns(columns))
+
+
+def _concrete(x) -> bool:
+    return isinstance(x, np.ndarray) or (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer))
+
+
+def as_columns(tree):
+    """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices); the rest
+    as it is. ``jit_by_columns``'s entry points stack them back first thing, and XLA folds that
+    stack into the split of the rollout's components (``_split``): the program then receives each
+    component as its own argument instead of copying it out of an (N, k) block in a loop of its
+    own (a third fewer fused loops in the default program, a fifth less compilation)."""
+
+    def split(x):
+        if isinstance(x, Columns):
+            return x
+        if _concrete(x) and np.ndim(x) >= 2 and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            host = np.asarray(x)
+            return Columns(host[:, i] for i in range(host.shape[1]))
+        return x
+
+    return jax.tree_util.tree_map(split, tree, is_leaf=lambda x: isinstance(x, Columns))
+
+
+def _stacked(tree):
+    is_columns = lambda x: isinstance(x, Columns)
+    return jax.tree_util.tree_map(lambda x: jnp.stack(x, axis=1) if is_columns(x) else x, tree, is_leaf=is_columns)
+
+
+class jit_by_columns:
+    """``jax.jit(fun, static_argnames=...)`` whose array arguments travel as ``as_columns``
+    (``lower`` and ``_cache_size`` as jit's). Traced arguments (a call under an outer jit or a
+    transformation) pass unchanged, and the program splits them itself."""
+
+    def __init__(self, fun, static_argnames=()):
+        @functools.wraps(fun)  # jit reads fun's signature through it (static arguments by name or position)
+        def stacked(*args, **kwargs):
+            return fun(*_stacked(args), **_stacked(kwargs))
+
+        self._jitted = jax.jit(stacked, static_argnames=static_argnames)
+        functools.update_wrapper(self, fun)
+
+    def __call__(self, *args, **kwargs):
+        return self._jitted(*as_columns(args), **as_columns(kwargs))
+
+    def lower(self, *args, **kwargs):
+        return self._jitted.lower(*as_columns(args), **as_columns(kwargs))
+
+    def _cache_size(self) -> int:
+        return self._jitted._cache_size()
+
+
+# Not by columns: its grid broadcasts each component to the N rollouts in a loop of its own either way.
 @functools.partial(jax.jit, static_argnames=("options",))
 def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
@@ -250,7 +312,7 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     return jax.tree_util.tree_map(unflat, metrics), (None if saved is None else jax.tree_util.tree_map(unflat, saved))
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
+@functools.partial(jit_by_columns, static_argnames=("options",))
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N."""
     n = jnp.shape(seeds)[0]
@@ -258,7 +320,7 @@ def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, mo
     return run(p, timing.dt, options)
 
 
-@functools.partial(jax.jit, static_argnames=("options",))
+@functools.partial(jit_by_columns, static_argnames=("options",))
 def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: Vehicle, timing: Timing, options: SimulationOptions,
                       effects: fx.Effects | None = None):
     """N independent rollouts with everything per rollout: gains, scenarios, seeds, simulated

@@ -138,7 +138,7 @@ SHARDED = textwrap.dedent("""
 
     def spy(gains, *rest):
         metrics, traj = real(gains, *rest)
-        calls.append({"inputs": len(gains.epsilon.sharding.device_set), "outputs": len(metrics["mse_x"].sharding.device_set),
+        calls.append({"inputs": len(gains.epsilon[0].sharding.device_set), "outputs": len(metrics["mse_x"].sharding.device_set),
                       "per_device": [s.data.shape[0] for s in metrics["mse_x"].addressable_shards]})
         return metrics, traj
 

@@ -70,7 +70,8 @@ class Spy:
 
     def __call__(self, gains, scenarios, seeds, *rest):
         self.seeds.append(np.asarray(seeds))
-        self.epsilon.append(np.asarray(gains.epsilon)[:, 0])
+        assert isinstance(gains.epsilon, quadjax.simulate.Columns)  # the engine hands each component over as its own array
+        self.epsilon.append(np.asarray(gains.epsilon[0]))
         if self.counter is not None:
             self.compiles_at_call.append(len(self.counter.names))
         return self.real(gains, scenarios, seeds, *rest)
