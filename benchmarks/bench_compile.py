@@ -14,10 +14,10 @@ alternating, ``--repeats`` times each, so that the ratios are measured side by s
 Programs:
     simulate      quadjax.simulate_flat: IAIBSMC hover gains, hover_d6, N = 1,024, 300 steps
     study         the default Monte Carlo study's chunk (configs/studies/hover_d6_distribution.toml:
-                  effects, vehicle spread), 1,024 rollouts, through simulate_rollouts
+                  effects, vehicle spread), 1,024 rollouts of 400 steps, through simulate_rollouts
     tune_eval     the default tuning job's evaluation (Problem.evaluate), 2 seeds
     tune_forward  its forward-mode value and gradient (13 gains), 2 seeds
-    tune_reverse  reverse mode through checkpointed segments of 200 steps, 2 seeds
+    tune_reverse  reverse mode through checkpointed segments of 100 steps, 2 seeds
 The horizon of the tuning programs is cut to 0.3 s: it is a static loop count, not the program's size.
 """
 
@@ -70,7 +70,7 @@ def _program(name: str):
         study = load_study(ROOT / "configs" / "studies" / "hover_d6_distribution.toml")
         job = build_job(study)
         inputs = job.make_inputs(np.arange(1024))
-        options = dataclasses.replace(job.options, n_steps=300)
+        options = dataclasses.replace(job.options, n_steps=400)  # a multiple of its save_every (200)
         return lambda *a: simulate.simulate_rollouts.lower(*a[:5], job.timing, options, *a[5:]), inputs
     from tuning.config import load_tuning
     from tuning.job import Problem
@@ -79,7 +79,7 @@ def _program(name: str):
     windows = tuple((0.15, 0.3) for _ in cfg.mse_windows)
     gradient = "reverse" if name == "tune_reverse" else "forward"
     cfg = dataclasses.replace(cfg, n_steps=300, horizon=0.3, mse_windows=windows, max_error_windows=windows, gradient=gradient,
-                              segment=200 if gradient == "reverse" else 0)
+                              segment=100 if gradient == "reverse" else 0)
     problem = Problem(cfg)
     fn = problem._evaluate if name == "tune_eval" else problem._value_and_grad
     args = (cfg.spec.initial(), jnp.arange(2, dtype=jnp.uint32), None)
@@ -108,8 +108,7 @@ def _run_child(name: str, tree: Path | None) -> dict:
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     root = tree or ROOT
     env["PYTHONPATH"] = os.pathsep.join([str(root), env.get("PYTHONPATH", "")])
-    code = f"import sys; sys.path.insert(0, {str(root)!r}); sys.argv = ['x', '_child', {name!r}]; exec(open({str(Path(__file__))!r}).read())"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=root, env=env)
+    done = subprocess.run([sys.executable, __file__, "_child", name], capture_output=True, text=True, cwd=root, env=env)
     if done.returncode:
         return {"program": name, "error": (done.stderr.strip().splitlines() or ["failed"])[-1]}
     return json.loads(done.stdout.strip().splitlines()[-1])

@@ -53,19 +53,33 @@ def _chunk_limit() -> int:
     return CHUNK if jax.default_backend() == "cpu" else ACCELERATOR_CHUNK
 
 
+class Columns(tuple):
+    """A batched array of shape (N, k, ...) given as its k columns x[:, i], each (N, ...): a leaf
+    already split into its components (``_split`` leaves it as it is). The compiled entry points
+    receive the per-rollout vectors so (``jit_by_columns``)."""
+
+
+jax.tree_util.register_pytree_node(Columns, lambda c: (tuple(c), None), lambda _, columns: Columns(columns))
+
+
+def _is_split(x) -> bool:
+    return isinstance(x, (list, Columns))
+
+
 def _split(tree):
-    """Every vector leaf as a list of its scalar components (0-d leaves as they are).
+    """Every vector leaf as a list of its scalar components (0-d leaves, and ``Columns``, as they are).
 
     Under ``vmap`` each component is one contiguous array over the batch, so every operation of
     the step is elementwise over the batch: no leaf is a (batch, 6) block that XLA would have to
     transpose or slice across.
     """
-    return jax.tree_util.tree_map(lambda x: [x[i] for i in range(x.shape[0])] if jnp.ndim(x) else x, tree)
+    split = lambda x: x if isinstance(x, Columns) or not jnp.ndim(x) else [x[i] for i in range(x.shape[0])]
+    return jax.tree_util.tree_map(split, tree, is_leaf=lambda x: isinstance(x, Columns))
 
 
 def _join(tree):
     """Inverse of ``_split``: stack the components back into the documented (k,) leaves."""
-    return jax.tree_util.tree_map(lambda x: jnp.stack(x) if isinstance(x, list) else x, tree, is_leaf=lambda x: isinstance(x, list))
+    return jax.tree_util.tree_map(lambda x: jnp.stack(x) if _is_split(x) else x, tree, is_leaf=_is_split)
 
 
 def _columnwise(f, shared: int = 0, result=_split):
@@ -152,9 +166,9 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     # batch really skips the draw (threefry and an inverse erf), which costs more than the rest
     # of the disturbance.
     disturbances = p.scenario.disturbance
-    periods = jax.vmap(lambda d: noise_period(d, dt))(disturbances)
+    periods = jax.vmap(lambda d: noise_period(_join(d), dt))(disturbances)
     period = jnp.where(jnp.min(periods) == jnp.max(periods), jnp.min(periods), 1)
-    noisy = jnp.any(jax.vmap(has_noise)(disturbances))
+    noisy = jnp.any(jax.vmap(lambda d: has_noise(_join(d)))(disturbances))
     draw = _columnwise(lambda q, k: ro.draw_noise(q, k, dt), shared=1)
     draw_effects = _columnwise(lambda q, k: ro.draw_effects_noise(q, k, dt, options), shared=1)
 
@@ -230,28 +244,17 @@ def keys(seeds) -> jax.Array:
 # --- public entry points ------------------------------------------------------------------------
 
 
-class Columns(tuple):
-    """A batched array of shape (N, k, ...) handed to a compiled entry point as its k columns
-    x[:, i], each (N, ...): how ``jit_by_columns`` passes the per-rollout vectors."""
-
-
-jax.tree_util.register_pytree_node(Columns, lambda c: (tuple(c), None), lambda _, columns: Columns(columns))
-
-
 def _concrete(x) -> bool:
     return isinstance(x, np.ndarray) or (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer))
 
 
 def as_columns(tree):
     """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices); the rest
-    as it is. ``jit_by_columns``'s entry points stack them back first thing, and XLA folds that
-    stack into the split of the rollout's components (``_split``): the program then receives each
-    component as its own argument instead of copying it out of an (N, k) block in a loop of its
-    own (a third fewer fused loops in the default program, a fifth less compilation)."""
+    as it is. The compiled program then receives each per-rollout component as its own argument
+    instead of copying it out of an (N, k) block in a loop of its own: a third fewer fused loops
+    in the default program, a sixth less XLA compilation (benchmarks/bench_compile.py)."""
 
     def split(x):
-        if isinstance(x, Columns):
-            return x
         if _concrete(x) and np.ndim(x) >= 2 and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
             host = np.asarray(x)
             return Columns(host[:, i] for i in range(host.shape[1]))
@@ -260,22 +263,14 @@ def as_columns(tree):
     return jax.tree_util.tree_map(split, tree, is_leaf=lambda x: isinstance(x, Columns))
 
 
-def _stacked(tree):
-    is_columns = lambda x: isinstance(x, Columns)
-    return jax.tree_util.tree_map(lambda x: jnp.stack(x, axis=1) if is_columns(x) else x, tree, is_leaf=is_columns)
-
-
 class jit_by_columns:
     """``jax.jit(fun, static_argnames=...)`` whose array arguments travel as ``as_columns``
-    (``lower`` and ``_cache_size`` as jit's). Traced arguments (a call under an outer jit or a
-    transformation) pass unchanged, and the program splits them itself."""
+    (``lower`` and ``_cache_size`` as jit's; ``fun`` must take ``Columns`` leaves, as
+    ``run`` does). Traced arguments (a call under an outer jit or a transformation) pass
+    unchanged, and the program splits them itself."""
 
     def __init__(self, fun, static_argnames=()):
-        @functools.wraps(fun)  # jit reads fun's signature through it (static arguments by name or position)
-        def stacked(*args, **kwargs):
-            return fun(*_stacked(args), **_stacked(kwargs))
-
-        self._jitted = jax.jit(stacked, static_argnames=static_argnames)
+        self._jitted = jax.jit(fun, static_argnames=static_argnames)
         functools.update_wrapper(self, fun)
 
     def __call__(self, *args, **kwargs):
