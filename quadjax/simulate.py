@@ -15,7 +15,9 @@ components (``_split``), so each is one contiguous array over the batch and ever
 emits is elementwise with unit stride (benchmarks/README.md: 3x over vmap of scan). What is the
 same for every rollout (one vehicle, one gain set, the windows) stays unbatched (``Shared``),
 and the jitted entry points receive the per-rollout vectors already split (``Columns``), so
-the program copies nothing into place before its time loop (benchmarks/bench_compile.py).
+the program copies nothing into place before its time loop (benchmarks/bench_compile.py). A
+program compiled ahead of time, ``simulate_flat.lower(*args, options=...).compile()``, is
+called with ``as_columns(args)``.
 
 Horizon (``n_steps``), ``save_every`` and the options are static; gains, scenarios, seeds,
 vehicles, dt and metric windows are traced, so changing them does not recompile.
