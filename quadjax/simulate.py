@@ -12,12 +12,11 @@ Every one of them runs ``run``: the rollouts are split into chunks of at most ``
 pieces of ``quadjax.rollout`` under ``vmap`` (scan of vmap: the step counter is shared) while the
 integrator runs on the whole batch. Everything a step reads or carries is split into scalar
 components (``_split``), so each is one contiguous array over the batch and every fused loop XLA
-emits is elementwise with unit stride (benchmarks/README.md: 3x over vmap of scan). What is the
-same for every rollout (one vehicle, one gain set, the windows) stays unbatched (``Shared``),
-and the jitted entry points receive the per-rollout vectors already split (``Columns``), so
-the program copies nothing into place before its time loop (benchmarks/bench_compile.py). A
-program compiled ahead of time, ``simulate_flat.lower(*args, options=...).compile()``, is
-called with ``as_columns(args)``.
+emits is elementwise with unit stride (benchmarks/README.md: 3x over vmap of scan). The jitted
+entry points receive the per-rollout vectors already split (``Columns``), so the program does
+not copy them into place before its time loop (benchmarks/bench_compile.py). A program compiled
+ahead of time, ``simulate_flat.lower(*args, options=...).compile()``, is called with
+``as_columns(args)``.
 
 Horizon (``n_steps``), ``save_every`` and the options are static; gains, scenarios, seeds,
 vehicles, dt and metric windows are traced, so changing them does not recompile.
@@ -67,41 +66,6 @@ class Columns(tuple):
 jax.tree_util.register_pytree_node(Columns, lambda c: (tuple(c), None), lambda _, columns: Columns(columns))
 
 
-class Shared:
-    """A part of ``rollout.Params`` that is the same for every rollout (one vehicle, one gain
-    set, the metric windows), given once, without the batch axis, instead of broadcast to N:
-    its components enter the time loop as scalars, so XLA neither writes N copies of each
-    before the loop nor reads them per rollout inside it. ``value``: the part, as one rollout
-    has it."""
-
-    def __init__(self, value):
-        self.value = value
-
-    def __repr__(self):
-        return f"Shared({self.value!r})"
-
-
-jax.tree_util.register_pytree_node(Shared, lambda s: ((s.value,), None), lambda _, children: Shared(children[0]))
-
-
-def _is_shared(x) -> bool:
-    return isinstance(x, Shared)
-
-
-def _per_rollout(f):
-    """``f`` applied to every leaf that has the batch axis (``Shared`` parts as they are)."""
-    return lambda tree: jax.tree_util.tree_map(lambda x: x if _is_shared(x) else f(x), tree, is_leaf=_is_shared)
-
-
-def _batch_axes(tree):
-    """vmap's in_axes for ``tree``: None for its ``Shared`` parts, 0 for the rest."""
-    return jax.tree_util.tree_map(lambda x: None if _is_shared(x) else 0, tree, is_leaf=_is_shared)
-
-
-def _unshared(tree):
-    return jax.tree_util.tree_map(lambda x: x.value if _is_shared(x) else x, tree, is_leaf=_is_shared)
-
-
 def _is_split(x) -> bool:
     return isinstance(x, (list, Columns))
 
@@ -122,16 +86,16 @@ def _join(tree):
     return jax.tree_util.tree_map(lambda x: jnp.stack(x) if _is_split(x) else x, tree, is_leaf=_is_split)
 
 
-def _columnwise(f, common: int = 0, result=_split):
+def _columnwise(f, shared: int = 0, result=_split):
     """``f`` over the batch: its arguments held split (``_split``), its result passed through
     ``result`` (split too, by default), ``f`` itself written for one rollout on the documented
-    shapes. The last ``common`` arguments (the step counter, a stage's time) are the same for
-    the whole batch and stay unbatched, and so do the ``Shared`` parts of the others."""
+    shapes. The last ``shared`` arguments (the step counter, a stage's time) are the same for
+    the whole batch and stay unbatched."""
 
     def over_batch(*args):
-        batched, rest = args[: len(args) - common], args[len(args) - common :]
-        one = lambda *b: result(f(*(_unshared(_join(x)) for x in b), *rest))
-        return jax.vmap(one, in_axes=tuple(_batch_axes(b) for b in batched))(*batched)
+        batched, common = args[: len(args) - shared], args[len(args) - shared :]
+        one = lambda *b: result(f(*map(_join, b), *common))
+        return jax.vmap(one)(*batched)
 
     return over_batch
 
@@ -151,12 +115,12 @@ def _along(devices, axis: int):
         spec = PartitionSpec(*([None] * axis), "batch")
         return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
-    return _per_rollout(constrain)
+    return lambda tree: jax.tree_util.tree_map(constrain, tree)
 
 
 def run(p: ro.Params, dt, options: SimulationOptions):
-    """N rollouts, every leaf of ``p`` with leading axis N but those of its ``Shared`` parts:
-    (metrics dict of (N,) arrays, trajectory with leading axes (N, n_steps // save_every) or None).
+    """N rollouts, every leaf of ``p`` with leading axis N: (metrics dict of (N,) arrays,
+    trajectory with leading axes (N, n_steps // save_every) or None).
 
     With D > 1 local devices (``quadjax.use_all_cores``) the batch is split over them, each
     device running its share of every step; nothing crosses devices inside the time loop. N
@@ -165,7 +129,7 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     holds rollouts c, c + C, c + 2 C, ..., so a batch sharded over devices along N stays
     sharded along every chunk.
     """
-    n = p.key.shape[0]
+    n = jax.tree_util.tree_leaves(p)[0].shape[0]
     devices = _batch_devices()
     d = len(devices) if devices else 1
     limit = _chunk_limit()
@@ -181,45 +145,36 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     def from_chunks(x):
         return jnp.reshape(jnp.swapaxes(x, 0, 1), (padded,) + x.shape[2:])[:n]
 
-    p = _per_rollout(pad)(p)
+    p = jax.tree_util.tree_map(pad, p)
     if devices:  # split in contiguous blocks: each device's rollouts stay on it through the reshape
         p = _along(devices, 0)(p)
-    chunks = _per_rollout(to_chunks)(p)
+    chunks = jax.tree_util.tree_map(to_chunks, p)
     if devices:
         chunks = _along(devices, 1)(chunks)
     if count == 1:
-        metrics, saved = _chunk(_per_rollout(lambda x: x[0])(chunks), dt, options)
+        metrics, saved = _chunk(jax.tree_util.tree_map(lambda x: x[0], chunks), dt, options)
         unchunk = lambda x: x[:n]
     else:
-        # lax.map runs over the per-rollout leaves; the Shared parts are the same in every chunk.
-        leaves, treedef = jax.tree_util.tree_flatten(chunks, is_leaf=_is_shared)
-        mapped = [i for i, leaf in enumerate(leaves) if not _is_shared(leaf)]
-
-        def one(chunk_leaves):
-            full = list(leaves)
-            for i, leaf in zip(mapped, chunk_leaves):
-                full[i] = leaf
-            return _chunk(jax.tree_util.tree_unflatten(treedef, full), dt, options)
-
-        metrics, saved = jax.lax.map(one, [leaves[i] for i in mapped])
+        metrics, saved = jax.lax.map(lambda q: _chunk(q, dt, options), chunks)
         unchunk = from_chunks
     return jax.tree_util.tree_map(unchunk, metrics), (None if saved is None else jax.tree_util.tree_map(unchunk, saved))
 
 
 def _chunk(p: ro.Params, dt, options: SimulationOptions):
     """N rollouts in one scan over time (see the module docstring)."""
-    columns = jax.vmap(_split, in_axes=(_batch_axes(p),), out_axes=_batch_axes(p))(p)  # once, before the loop
+    columns = jax.vmap(_split)(p)  # computed once, before the loop
     # A fresh noise sample is due at the multiples of the common hold period when there is one,
     # else at every step (drawing at a step inside an interval gives back the held sample). Both
     # reductions over the batch happen once, before the loop: a sharded batch then runs its
     # time loop without any communication between devices. ``lax.cond`` on a flag shared by the
     # batch really skips the draw (threefry and an inverse erf), which costs more than the rest
     # of the disturbance.
-    periods = _columnwise(lambda q: noise_period(q.scenario.disturbance, dt), result=lambda r: r)(columns)
+    disturbances = p.scenario.disturbance
+    periods = jax.vmap(lambda d: noise_period(_join(d), dt))(disturbances)
     period = jnp.where(jnp.min(periods) == jnp.max(periods), jnp.min(periods), 1)
-    noisy = jnp.any(_columnwise(lambda q: has_noise(q.scenario.disturbance), result=lambda r: r)(columns))
-    draw = _columnwise(lambda q, k: ro.draw_noise(q, k, dt), common=1)
-    draw_effects = _columnwise(lambda q, k: ro.draw_effects_noise(q, k, dt, options), common=1)
+    noisy = jnp.any(jax.vmap(lambda d: has_noise(_join(d)))(disturbances))
+    draw = _columnwise(lambda q, k: ro.draw_noise(q, k, dt), shared=1)
+    draw_effects = _columnwise(lambda q, k: ro.draw_effects_noise(q, k, dt, options), shared=1)
 
     def refresh(carry, k):
         carry = carry._replace(noise=jax.lax.cond(noisy & (k % period == 0), lambda: draw(columns, k), lambda: carry.noise))
@@ -238,11 +193,11 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     pack_state, unpack_state = packing(carry0.state)
     pack = lambda c: c._replace(state=pack_state(c.state))
     unpack = lambda c: c._replace(state=unpack_state(c.state))
-    step_inputs = _columnwise(lambda c, q, k: ro.step_inputs(c, k, q, dt, options), common=1)
+    step_inputs = _columnwise(lambda c, q, k: ro.step_inputs(c, k, q, dt, options), shared=1)
     # The carry stays split; the trajectory sample is stored as documented, (N, ...) per leaf.
-    finish = _columnwise(lambda c, q, y, out, d, k: ro.finish_step(c, k, q, dt, options, y, out, d), common=1,
+    finish = _columnwise(lambda c, q, y, out, d, k: ro.finish_step(c, k, q, dt, options, y, out, d), shared=1,
                          result=lambda r: (_split(r[0]), r[1]))
-    one_field = _columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), common=1)
+    one_field = _columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), shared=1)
     integrate = INTEGRATORS[options.integrator]
 
     def step(carry, k):
@@ -273,14 +228,15 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
 
 def params(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: Vehicle, windows, options: SimulationOptions,
            effects: fx.Effects | None = None) -> ro.Params:
-    """``rollout.Params`` of N rollouts, every argument with leading axis N or ``Shared`` by all
-    of them (``windows``: a ``MetricWindows`` of (N, 2) leaves); neutral effects where ``options``
-    compiles effects in but none are given; effects given while none is compiled in are refused."""
+    """``rollout.Params`` of N rollouts, every argument with leading axis N (``windows``: a
+    ``MetricWindows`` of (N, 2) leaves); neutral effects where ``options`` compiles effects in but
+    none are given; effects given while none is compiled in are refused."""
+    n = jnp.shape(seeds)[0]
     if not options.effects.active:
         if effects is not None:
             raise ValueError("effects were given, but options.effects compiles none in (see quadjax.effects.EffectOptions)")
     elif effects is None:
-        effects = Shared(fx.no_effects())
+        effects = broadcast(fx.no_effects(), n)
     return ro.Params(gains, scenarios, keys(seeds), vehicles, models, windows, effects)
 
 
@@ -348,7 +304,8 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
         lambda x: jnp.reshape(jnp.broadcast_to(jnp.expand_dims(x, [a for a in range(3) if a != axis]), (G, C, S) + x.shape[1:]), (n,) + x.shape[1:]),
         tree,
     )
-    p = params(grid(gains, 0), grid(scenarios, 1), grid(seeds, 2), Shared(vehicle), Shared(model), Shared(timing.windows), options)
+    p = params(grid(gains, 0), grid(scenarios, 1), grid(seeds, 2), broadcast(vehicle, n), broadcast(model, n),
+               broadcast(timing.windows, n), options)
     metrics, saved = run(p, timing.dt, options)
     unflat = lambda x: jnp.reshape(x, (G, C, S) + x.shape[1:])
     return jax.tree_util.tree_map(unflat, metrics), (None if saved is None else jax.tree_util.tree_map(unflat, saved))
@@ -357,7 +314,9 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
 @functools.partial(jit_by_columns, static_argnames=("options",))
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N."""
-    return run(params(gains, scenarios, seeds, Shared(vehicle), Shared(model), Shared(timing.windows), options), timing.dt, options)
+    n = jnp.shape(seeds)[0]
+    p = params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n), broadcast(timing.windows, n), options)
+    return run(p, timing.dt, options)
 
 
 @functools.partial(jit_by_columns, static_argnames=("options",))
@@ -366,10 +325,8 @@ def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicl
     """N independent rollouts with everything per rollout: gains, scenarios, seeds, simulated
     vehicles, the controllers' models and (optionally) the effects' parameters all have the same
     leading axis N (the engine's unit)."""
-    # The windows per rollout, not Shared: with them shared, one MSE of a sweep differed by one
-    # ulp between one and two devices (tests/test_distributed.py asserts the results bit for bit).
-    windows = broadcast(timing.windows, jnp.shape(seeds)[0])
-    return run(params(gains, scenarios, seeds, vehicles, models, windows, options, effects), timing.dt, options)
+    n = jnp.shape(seeds)[0]
+    return run(params(gains, scenarios, seeds, vehicles, models, broadcast(timing.windows, n), options, effects), timing.dt, options)
 
 
 def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, model: Vehicle, timing: Timing,

@@ -200,8 +200,7 @@ def _metric_windows(windows: LossWindows) -> MetricWindows:
 
 def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
                   perturbation=None) -> dict:
-    """N independent rollouts: gains, scenarios, windows and seeds all with the same leading axis N
-    (gains may be one set for all, ``quadjax.simulate.Shared``).
+    """N independent rollouts: gains, scenarios, windows and seeds all with the same leading axis N.
 
     ``perturbation``: a ``tuning.uncertainty.Perturbation`` per rollout (leading axis N) for a
     robust job, applied to the scenarios and the (rotor-limited) vehicle; ``options.effects`` must
@@ -216,12 +215,12 @@ def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     if not isinstance(options.metrics, LossTerms):
         raise ValueError(f"options.metrics must be a tuning.loss.LossTerms, got {options.metrics!r}")
     n = jnp.shape(seeds)[0]
-    vehicles, effects = simulate.Shared(vehicle), None
+    vehicles, effects = broadcast(vehicle, n), None
     if perturbation is not None:
         from tuning.uncertainty import apply
 
-        scenarios, vehicles, effects = apply(perturbation, scenarios, broadcast(vehicle, n))
-    p = simulate.params(gains, scenarios, seeds, vehicles, simulate.Shared(model), _metric_windows(windows), options, effects)
+        scenarios, vehicles, effects = apply(perturbation, scenarios, vehicles)
+    p = simulate.params(gains, scenarios, seeds, vehicles, broadcast(model, n), _metric_windows(windows), options, effects)
     per, trajectory = simulate.run(p, jnp.asarray(dt, jnp.result_type(float)), options)
     per = with_objective(per, options.metrics, options.n_steps * jnp.asarray(dt, jnp.result_type(float)))
     return {**per, "trajectory": trajectory} if trajectory is not None else per
@@ -241,7 +240,7 @@ def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seed
         from tuning.uncertainty import pick
 
         perturbation = pick(draws, jnp.repeat(jnp.arange(C), S), flat_seeds)
-    flat = flat_rollouts(simulate.Shared(gains), per_scenario(scenarios), per_scenario(windows), flat_seeds,
+    flat = flat_rollouts(broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), flat_seeds,
                          vehicle, model, dt, options, perturbation)
     return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (C, S) + x.shape[1:]), flat)
 
