@@ -255,7 +255,7 @@ def _concrete(x) -> bool:
 def as_columns(tree):
     """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices); the rest
     as it is. The compiled program then receives each per-rollout component as its own argument
-    instead of copying it out of an (N, k) block in a loop of its own: a third fewer fused loops
+    instead of copying it out of an (N, k) block in a loop of its own: a quarter fewer fused loops
     in the default program, a sixth less XLA compilation (benchmarks/bench_compile.py)."""
 
     def split(x):
