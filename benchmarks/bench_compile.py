@@ -1,6 +1,6 @@
 """Compile-time benchmark: tracing, lowering and XLA compilation of the programs every job compiles.
 
-    .venv/bin/python benchmarks/bench_compile.py [--programs simulate,study,tune_eval,tune_forward]
+    .venv/bin/python benchmarks/bench_compile.py [--programs simulate,study,tune_eval,tune_forward,tune_reverse]
                                                  [--baseline DIR] [--repeats 2] [--out FILE]
 
 Each program is compiled in a fresh child process (no compilation cache, one device, so that the
@@ -44,7 +44,7 @@ def _fusions(compiled) -> tuple[int, int]:
 
 
 def _program(name: str):
-    """(jitted function, arguments) of one program."""
+    """(a function that traces and lowers the program, its arguments) of one program."""
     import dataclasses
 
     import jax
@@ -92,7 +92,7 @@ def _child(name: str) -> dict:
     import quadjax
 
     lower, args = _program(name)
-    cpu, wall = time.process_time(), time.perf_counter()
+    cpu = time.process_time()
     lowered = lower(*args)  # trace + lower
     traced_cpu = time.process_time() - cpu
     cpu, wall = time.process_time(), time.perf_counter()

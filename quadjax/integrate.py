@@ -7,7 +7,7 @@ from typing import Callable
 import jax
 import jax.numpy as jnp
 
-from quadjax.tree import plus_tied_zero, tied_zero
+from quadjax.tree import tied_to
 
 # The classical Runge-Kutta tableau: node c_i (also the a_{i,i-1} that scales the previous
 # stage) and weight 6 b_i of stages 1-4.
@@ -84,7 +84,7 @@ def rk4_step(vector_field: Callable, t, y, dt):
 
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
     following = (jnp.append(nodes[1:], 0.0), jnp.append(weights[1:], 0.0))
-    zero = plus_tied_zero(jax.tree_util.tree_map(jnp.zeros_like, y0), tied_zero(y0))  # see tree.tied_zero
+    zero = tied_to(jax.tree_util.tree_map(jnp.zeros_like, y0), y0)  # see tree.tied_to
     (_, increment, _, _), aux = jax.lax.scan(stage, (y0, zero, nodes[0], weights[0]), following)
     return unpack(_axpy(dt / 6.0, increment, y0)), jax.tree_util.tree_map(lambda a: a[0], aux)
 

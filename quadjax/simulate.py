@@ -39,7 +39,7 @@ from quadjax.disturbances import has_noise, noise_period
 from quadjax.integrate import INTEGRATORS, packing
 from quadjax.params import Vehicle
 from quadjax.rollout import SimulationOptions, Timing, TrajectorySample, make_timing  # noqa: F401  (public names)
-from quadjax.tree import broadcast, plus_tied_zero, tied_zero
+from quadjax.tree import broadcast, tied_to
 
 # Rollouts simulated together in one time loop. Each step runs a few hundred fused loops over
 # the batch, each reading a few of the ~300 per-rollout arrays of the step; batches of ~1000
@@ -213,10 +213,10 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
         new, saved = finish(carry, cols, proposed, out, disturbance, k)
         return pack(new), saved
 
-    # The first carry is tied to the gains (``tree.tied_zero``): under jvp or vmap of the whole
+    # The first carry is tied to the gains (``tree.tied_to``): under jvp or vmap of the whole
     # rollout (forward-mode gradients, the tuner's candidates) scan's fixed point over the carry
     # then holds after one pass over the step (a forward-mode gradient traces in half the time).
-    final, saved = ro.scan(step, plus_tied_zero(pack(carry0), tied_zero(columns.gains)), options)
+    final, saved = ro.scan(step, tied_to(pack(carry0), columns.gains), options)
     metrics = _columnwise(lambda c, q: ro.finalize(c, q, dt, options), result=lambda r: r)(unpack(final), columns)
     if saved is not None:
         saved = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 1, 0), saved)  # (T, N, ...) -> (N, T, ...)

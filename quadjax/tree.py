@@ -39,22 +39,19 @@ def to_numpy(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def tied_zero(tree):
-    """A float 0 that JAX's transformations see as depending on every floating leaf of ``tree``.
+def tied_to(tree, source):
+    """``tree`` with a zero added to every floating leaf that JAX's transformations see as
+    depending on every floating leaf of ``source`` (other leaves as they are).
 
-    It is ``where(False, sum of the leaves' first elements, 0)``: exactly zero whatever the leaves
-    hold (NaN included), and XLA removes the select and the sums. A scan whose first carry adds it
-    has, under ``jvp`` or ``vmap`` of the whole loop, nonzero (batched) tangents in every carry
-    component from the start, so scan's fixed point over which components carry them holds after
-    one pass over the loop body instead of one pass per link of the chain from ``tree`` to the
-    last component it reaches: trace time, not results (``benchmarks/README.md``).
+    The zero is ``where(False, sum of the source leaves' first elements, 0)``: exactly +0 whatever
+    ``source`` holds (NaN included; a -0 leaf becomes +0), and XLA removes the select and the
+    sums. A scan whose first carry is tied to its parameters has, under ``jvp`` or ``vmap`` of the
+    whole loop, nonzero (batched) tangents in every carry component from the start, so scan's
+    fixed point over which components carry them holds after one pass over the loop body instead
+    of one pass per link of the chain from the parameters to the last component they reach:
+    trace time, not results (``benchmarks/README.md``).
     """
-    leaves = [jnp.ravel(x)[0] for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(jnp.result_type(x), jnp.floating) and jnp.size(x)]
-    total = sum(leaves, jnp.zeros((), jnp.result_type(float)))
-    return jnp.where(False, total, 0.0)
-
-
-def plus_tied_zero(tree, zero):
-    """Every floating leaf of ``tree`` plus ``zero`` (``tied_zero``); other leaves as they are."""
-    add = lambda x: x + zero.astype(x.dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x
-    return jax.tree_util.tree_map(add, tree)
+    floating = lambda x: jnp.issubdtype(jnp.result_type(x), jnp.floating)
+    firsts = [jnp.ravel(x)[0] for x in jax.tree_util.tree_leaves(source) if floating(x) and jnp.size(x)]
+    zero = jnp.where(False, sum(firsts, jnp.zeros((), jnp.result_type(float))), 0.0)
+    return jax.tree_util.tree_map(lambda x: x + zero.astype(x.dtype) if floating(x) else x, tree)

@@ -137,20 +137,20 @@ def test_float32_agrees_with_float64():
         assert abs(a[name] - b[name]) <= 1.5e-3, name
 
 
-def test_tied_zero_is_exactly_zero_and_has_a_tangent():
-    """``tree.tied_zero`` (added to rk4_step's increment and to the first carry, so that scan's
-    jvp/vmap fixed point holds in one pass) is +0 even when the leaves hold NaN or inf, adds
-    nothing to a value (-0 becomes +0), leaves integers alone, and has an instantiated (not
-    symbolic) zero tangent under jvp."""
-    from quadjax.tree import plus_tied_zero, tied_zero
+def test_tied_to_adds_an_exact_zero_with_a_tangent():
+    """``tree.tied_to`` (rk4_step's increment and the first carry are tied, so that scan's
+    jvp/vmap fixed point holds in one pass) adds +0 even when the source holds NaN or inf (a -0
+    leaf becomes +0), leaves integers alone, and gives a tangent computed from the source (an
+    instantiated zero, not a symbolic one) under jvp."""
+    from quadjax.tree import tied_to
 
-    tree = {"a": jnp.asarray([jnp.nan, 1.0]), "b": jnp.asarray(jnp.inf), "n": jnp.asarray(3, jnp.int32)}
-    zero = tied_zero(tree)
-    assert float(zero) == 0.0 and not np.signbit(float(zero))
-    added = plus_tied_zero({"x": jnp.asarray([-0.0, 2.5]), "n": jnp.asarray(7, jnp.int32)}, zero)
-    np.testing.assert_array_equal(np.asarray(added["x"]), [0.0, 2.5])
-    assert added["n"].dtype == jnp.int32 and int(added["n"]) == 7
-    value, tangent = jax.jvp(lambda x: tied_zero({"a": x}), (jnp.ones(2),), (jnp.ones(2),))
+    source = {"a": jnp.asarray([jnp.nan, 1.0]), "b": jnp.asarray(jnp.inf), "n": jnp.asarray(3, jnp.int32)}
+    tied = tied_to({"x": jnp.asarray([-0.0, 2.5]), "z": jnp.zeros(()), "n": jnp.asarray(7, jnp.int32)}, source)
+    np.testing.assert_array_equal(np.asarray(tied["x"]), [0.0, 2.5])
+    assert float(tied["z"]) == 0.0 and not np.signbit(float(tied["z"]))
+    assert tied["n"].dtype == jnp.int32 and int(tied["n"]) == 7
+    zero_tied_to = lambda y: tied_to(jnp.zeros(()), {"a": y})
+    value, tangent = jax.jvp(zero_tied_to, (jnp.ones(2),), (jnp.ones(2),))
     assert float(value) == 0.0 and float(tangent) == 0.0
-    jaxpr = jax.make_jaxpr(lambda x: jax.jvp(lambda y: tied_zero({"a": y}), (x,), (x,))[1])(jnp.ones(2))
+    jaxpr = jax.make_jaxpr(lambda x: jax.jvp(zero_tied_to, (x,), (x,))[1])(jnp.ones(2))
     assert jaxpr.eqns, "the tangent is computed from the input, not a symbolic zero"
