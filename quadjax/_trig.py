@@ -12,12 +12,21 @@ vectorise over the batch. In float64 (or any other
 dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin`` themselves, so x64 runs keep full
 double precision. ``sincos`` marks its results ``stored`` (computed once per fused program
 rather than once per reader). The measurements behind all this are in benchmarks/README.md.
+
+``sincos`` and ``arcsin`` are jitted, and so are the per-axis pieces of the law, the reference
+and the disturbance (``control.sliding_surface``, ``control.commanded_acceleration``,
+``references._axis_at``, ``disturbances._axis_part``): a trace of the closed loop calls each at
+many places with the same scalar shapes, and a jitted function is traced once and reused at the
+others (the default simulate program traces in 0.3 of 1.6 CPU-s less, a forward-mode tuning
+gradient in 1.2 of 3.9). XLA inlines the calls before it optimises, so the compiled program is
+the one it was (same fused loops, same numbers).
 """
 
 from __future__ import annotations
 
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -47,6 +56,7 @@ def _is_f32(x) -> bool:
     return jnp.result_type(x) == jnp.float32
 
 
+@jax.jit
 def sincos(x):
     """(sin x, cos x) sharing one range reduction; x in rad."""
     x = jnp.asarray(x)
@@ -73,6 +83,7 @@ def cos(x):
     return sincos(x)[1]
 
 
+@jax.jit
 def arcsin(x):
     """arcsin x in rad for x in [-1, 1] (NaN outside, like ``jnp.arcsin``)."""
     x = jnp.asarray(x)

@@ -23,6 +23,7 @@ import dataclasses
 import math
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from quadjax import _trig
@@ -125,11 +126,13 @@ def saturation(sigma: jnp.ndarray) -> jnp.ndarray:
     return jnp.clip(sigma, -1.0, 1.0)
 
 
+@jax.jit  # traced once and reused by every axis (see quadjax._trig)
 def sliding_surface(c_i, lambda_i, error, error_rate, error_integral):
     """s = z_{i+1} = c_i z_i + z_dot_i + lambda_i e_i, eq. (18)."""
     return c_i * error + error_rate + lambda_i * error_integral
 
 
+@jax.jit  # traced once and reused by every axis (see quadjax._trig)
 def commanded_acceleration(gains: Gains, error, error_rate, surface, surface_integral, disturbance_estimate, reference_acceleration):
     """The bracket of eq. (29): the acceleration f + g u that the law asks for, per axis.
 

@@ -101,6 +101,7 @@ def paper_group(group: int, axis: str = "x") -> Disturbance:
     return make_disturbance(**on_axis(axis, **chosen)) if chosen else make_disturbance()
 
 
+@jax.jit  # traced once and reused by every axis (see quadjax._trig)
 def _axis_part(d: Disturbance, t: jnp.ndarray):
     """D(t) without the noise term on one axis (every field of ``d`` a scalar)."""
     in_pulse = (t >= d.pulse_start) & (t < d.pulse_start + d.pulse_width)

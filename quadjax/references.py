@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from quadjax import _trig
@@ -36,6 +37,7 @@ class ReferenceSample(NamedTuple):
     acceleration: jnp.ndarray
 
 
+@jax.jit  # traced once and reused by every axis (see quadjax._trig)
 def _axis_at(offset, amplitude, frequency, phase, rate, t):
     """r(t), r_dot(t), r_ddot(t) of one axis of the family in the module docstring."""
     sine, cosine = _trig.sincos(frequency * t + phase)

@@ -27,22 +27,26 @@ def test_mse_equals_simulate():
 
     Compared without rotor saturation: saturated, the Table II loop chatters between the rotor
     limits and is chaotic (float rounding differences grow by orders of magnitude within 0.5 s).
+    The tuning side is the program the tuner runs within rotor limits (the rotor chain compiled
+    in), flown here with limits out of reach (a negative minimum, 1e5 rad/s), then within them:
+    one compiled program for both halves.
     """
     gains, sc = load_preset("IAIBSMC", "hover"), load_scenario("hover_d6").scenario
     n = 500
     windows = LossWindows(jnp.asarray([[0.25, 0.5]]), jnp.asarray([[0.25, 0.5]]))
     rollouts = jax.jit(batch_rollouts, static_argnames="options")
     copts = q.ControllerOptions(tilt_limit=math.radians(45))
+    limited = loss_options(n, copts, LossTerms(rotor_speed_bounds=(0.0, 2711.0)), rotor_chain=True, save_every=1)
     metrics, _ = q.simulate_batch(stack(gains), stack(sc), jnp.arange(2), q.PAPER_VEHICLE, q.PAPER_VEHICLE,
                                   q.make_timing(horizon=0.5, mse=(0.25, 0.5)), q.SimulationOptions(n_steps=n, controller=copts))
-    per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE, q.PAPER_VEHICLE, 1e-3,
-                   loss_options(n, copts, LossTerms(), rotor_chain=False))
+    per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE.with_rotor_limits(-1.0, 1e5), q.PAPER_VEHICLE,
+                   1e-3, limited)
+    assert float(np.max(per["peak_command_speed"])) < 1e5  # the limits are never reached
     np.testing.assert_allclose(np.asarray(per["mse"][0, :, 0]), np.asarray(metrics["mse_x"]).ravel(), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(per["mse"][0, :, 1]), np.asarray(metrics["mse_y"]).ravel(), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(per["peak_tilt"][0]), np.asarray(metrics["peak_tilt"]).ravel(), rtol=1e-4)
     assert np.array_equal(np.asarray(per["diverged"][0]), np.asarray(metrics["diverged"]).ravel())
     # With the limits on, the rotors never turn faster than the limit, but Table II asks for far more.
-    limited = loss_options(n, copts, LossTerms(rotor_speed_bounds=(0.0, 2711.0)), rotor_chain=True, save_every=1)
     per = rollouts(gains, stack(sc), windows, jnp.arange(2), q.PAPER_VEHICLE.with_rotor_limits(0.0, 2711.0), q.PAPER_VEHICLE,
                    1e-3, limited)
     from quadjax.dynamics import rotor_speeds_squared

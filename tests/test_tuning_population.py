@@ -79,13 +79,17 @@ def test_population_lowers_the_loss_and_selects_on_validation(pop, tmp_path):
     assert starts.shape == (4, cfg.spec.size)
     np.testing.assert_array_equal(starts[0], np.asarray(cfg.spec.initial()))  # the initial gains are a start
     # Selection picks the candidate with the lowest validation loss among those that never diverged,
-    # as an independent evaluation of each candidate on every validation seed says.
+    # as an independent evaluation of each candidate on every validation seed says: the population's
+    # own evaluation (not select's), one candidate at a time holding all K * cull_seeds = 8 slots,
+    # the shape of the cullings below (one compiled program for both).
     chosen = select(cfg, problem.problem, starts, quiet)
-    validation = jnp.asarray(cfg.validation_seeds, dtype=jnp.uint32)
+    validation = np.asarray(cfg.validation_seeds, dtype=np.uint32)
+    slots_of = lambda i: share_slots(np.arange(len(starts)) == i, len(starts) * cfg.optimizer.cull_seeds, validation, 1)
+    assert len(slots_of(0).seeds) == len(validation) and slots_of(0).mask.all()  # every validation seed, no padding
     own = []
-    for u in starts:
-        loss, per = problem.problem.evaluate(jnp.asarray(u), validation)
-        own.append((int(np.sum(np.asarray(per["diverged"]))), float(loss)))
+    for i in range(len(starts)):
+        loss, diverged = problem.evaluate(jnp.asarray(starts), slots_of(i))
+        own.append((int(np.asarray(diverged)[i]), float(np.asarray(loss)[i])))
     safe = [i for i, (d, _) in enumerate(own) if d == 0]
     assert safe and chosen["index"] == min(safe, key=lambda i: own[i][1])
     # (batched and single float32 rollouts round differently: a few 1e-4 here)
