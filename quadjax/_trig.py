@@ -18,8 +18,9 @@ and the disturbance (``control.sliding_surface``, ``control.commanded_accelerati
 ``references._axis_at``, ``disturbances._axis_part``): a trace of the closed loop calls each at
 many places with the same scalar shapes, and a jitted function is traced once and reused at the
 others (``benchmarks/bench_compile.py``: the default simulate program traces and lowers in
-1.1-1.2 CPU-s instead of 1.5, a forward-mode tuning gradient in 3.3 instead of 4.3). XLA inlines the calls before it optimises, so the compiled program is
-the one it was (same fused loops, same numbers).
+1.1-1.2 CPU-s instead of 1.5, a forward-mode tuning gradient in 3.3 instead of 4.3). XLA inlines
+the calls before it optimises, so the compiled program is the one it was (same fused loops,
+same numbers).
 """
 
 from __future__ import annotations

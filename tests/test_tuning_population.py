@@ -92,7 +92,7 @@ def test_population_lowers_the_loss_and_selects_on_validation(pop, tmp_path):
         own.append((int(np.asarray(diverged)[i]), float(np.asarray(loss)[i])))
     safe = [i for i, (d, _) in enumerate(own) if d == 0]
     assert safe and chosen["index"] == min(safe, key=lambda i: own[i][1])
-    # (batched and single float32 rollouts round differently: a few 1e-4 here)
+    # (select's batch of 4 x 8 rollouts and this one of 8 round differently in float32: a few 1e-4 here)
     np.testing.assert_allclose(chosen["val_loss"], own[chosen["index"]][1], rtol=5e-3)
     # The population run ends below every start on the same validation seeds.
     result = run_population(cfg, tmp_path, log=quiet, problem=problem)
