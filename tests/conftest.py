@@ -58,7 +58,9 @@ SPLIT = ("test_notebooks.py", "test_cli_errors.py")
 # test_tuning_population evaluate test_tuning_job's random-search shape. Run on one worker, one
 # after the other, they load those programs from the compilation cache instead of compiling them
 # at the same time on both workers.
+# test_integrate's float32 rollout is test_control's (the same jitted ``jit_rollout`` and options).
 GROUP = {name: "test_tuning_job" for name in ("test_tuning_cli.py", "test_tuning_robust.py", "test_tuning_population.py")}
+GROUP["test_integrate.py"] = "test_control"
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,8 +1,11 @@
 """The command line on bad input: exit code 2, one line ``quadjax: error: ...`` naming the key, no traceback.
 
-Each case starts a fresh ``python -m quadjax`` (about 2-3 s: Python plus the jax import), so
-the list is short; the wider range of bad configs is covered in-process by ``test_config.py``.
-No case here runs a simulation: every one must fail during validation.
+The cases call ``quadjax.cli.main`` in this process (what ``python -m quadjax`` runs after it
+sets up the devices and the compilation cache), with the working directory and the streams of a
+real invocation; ``test_the_program_itself_reports_one_line`` starts a real ``python -m quadjax``
+(about 2-3 s: Python plus the jax import) on one of them, so that the program's own entry point
+is checked too. The wider range of bad configs is covered by ``test_config.py``. No case here runs
+a simulation: every one must fail during validation.
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from types import SimpleNamespace
 
 import pytest
 
@@ -25,12 +29,28 @@ def hover_with(old: str, new: str) -> str:
     return HOVER_TEXT.replace(old, new)
 
 
-def run_cli(*args, cwd):
+def run_program(*args, cwd):
+    """``python -m quadjax ARGS`` in a new process."""
     env = dict(os.environ, JAX_PLATFORMS="cpu", PYTHONWARNINGS="ignore")
     return subprocess.run(
         [sys.executable, "-m", "quadjax", *map(str, args)],
         cwd=cwd, env=env, capture_output=True, text=True, timeout=120,
     )
+
+
+@pytest.fixture
+def run_cli(monkeypatch, capsys):
+    """``run_cli(*args, cwd=...)``: ``cli.main(args)`` run from ``cwd`` in this process, as
+    (returncode, stdout, stderr) like ``subprocess.run`` gives them."""
+
+    def run(*args, cwd):
+        monkeypatch.chdir(cwd)
+        capsys.readouterr()
+        code = cli.main([str(a) for a in args])
+        out, err = capsys.readouterr()
+        return SimpleNamespace(returncode=code, stdout=out, stderr=err)
+
+    return run
 
 
 def assert_one_line_error(result, *fragments):
@@ -57,7 +77,7 @@ BAD_CONFIGS = {
 
 
 @pytest.mark.parametrize("case", list(BAD_CONFIGS))
-def test_simulate_bad_config(case, tmp_path):
+def test_simulate_bad_config(case, tmp_path, run_cli):
     text, *fragments = BAD_CONFIGS[case]
     (tmp_path / "bad.toml").write_text(text)
     result = run_cli("simulate", "bad.toml", "--out", "out", cwd=tmp_path)
@@ -65,21 +85,29 @@ def test_simulate_bad_config(case, tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-def test_simulate_missing_file(tmp_path):
+def test_the_program_itself_reports_one_line(tmp_path):
+    """The same as ``test_simulate_bad_config[unknown key]`` through ``python -m quadjax``."""
+    text, *fragments = BAD_CONFIGS["unknown key"]
+    (tmp_path / "bad.toml").write_text(text)
+    assert_one_line_error(run_program("simulate", "bad.toml", "--out", "out", cwd=tmp_path), *fragments)
+    assert not (tmp_path / "out").exists()
+
+
+def test_simulate_missing_file(tmp_path, run_cli):
     assert_one_line_error(run_cli("simulate", "missing.toml", cwd=tmp_path), "missing.toml", "does not exist")
 
 
-def test_simulate_invalid_toml(tmp_path):
+def test_simulate_invalid_toml(tmp_path, run_cli):
     (tmp_path / "broken.toml").write_text(HOVER_TEXT.replace("[integration]", "[integration", 1))
     assert_one_line_error(run_cli("simulate", "broken.toml", cwd=tmp_path), "broken.toml", "not valid TOML")
 
 
-def test_reproduce_zero_seeds(tmp_path):
+def test_reproduce_zero_seeds(tmp_path, run_cli):
     assert_one_line_error(run_cli("reproduce", "--out", "out", "--seeds", "0", cwd=tmp_path), "--seeds", ">= 1")
     assert not (tmp_path / "out").exists()
 
 
-def test_reproduce_missing_gains_file(tmp_path):
+def test_reproduce_missing_gains_file(tmp_path, run_cli):
     result = run_cli("reproduce", "--out", "out", "--gains", "missing.toml", cwd=tmp_path)
     assert_one_line_error(result, "--gains", "missing.toml", "does not exist")
     assert not (tmp_path / "out").exists()

@@ -2,13 +2,18 @@
 
 Everything here runs in subprocesses: ``--xla_force_host_platform_device_count`` must be set
 before JAX starts, and ``jax.distributed.initialize`` must come before any computation. The
-sweep is 12 rollouts of 0.2 s in 2 chunks of 6 (room for 8; the engine balances the chunks), so
-that two processes get one chunk each and two devices get 3 rollouts each. The comparison is exact
-(identical bytes of every table, identical arrays in every chunk file): a rollout's arithmetic
-is the same whichever device or process runs it. (``assert_same_results`` takes an rtol should a
-future partitioned program round differently.) The subprocesses share a persistent
-compilation cache. Every subprocess has a timeout and is killed with SIGKILL on expiry (JAX's
-distributed runtime catches SIGTERM).
+sweep is 12 rollouts of 0.2 s. The reference runs on 1 device in 4 chunks of 3 (an odd chunk
+size); two processes split those chunks 2 and 2 (the reference's compiled program); a fresh run
+on 2 devices takes 3 chunks of 4 (a larger memory budget: 2 rollouts per device), and so does the
+reference resumed on 2 devices (its chunks of 3 padded to 4): the same program again. So the
+module compiles two sweep programs. The comparison is exact (identical bytes of every table,
+identical arrays in the chunk files, concatenated where the chunking differs): a rollout's
+arithmetic is the same whichever device or process runs it. (``assert_same_results`` takes an
+rtol should a future partitioned program round differently. One rollout per device is a
+different program, which XLA may round differently in the last digit: measured 24.25501 against
+24.25503 for one peak tilt, so no test here runs 1 rollout per device.) The subprocesses share a
+persistent compilation cache. Every subprocess has a timeout and is killed with SIGKILL on
+expiry (JAX's distributed runtime catches SIGTERM).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -48,8 +54,9 @@ gain = "k"
 axes = ["x", "y"]
 values = [0.5, 2.0]
 [memory]
-budget_mb = 0.5
+budget_mb = 0.2
 """
+WIDER = CONFIG.replace("budget_mb = 0.2", "budget_mb = 0.3")  # on 2 devices: 3 chunks of 4
 TABLES = ("rollouts.csv", "aggregate.csv", "best.csv", "best_gains_IAIBSMC.toml")
 
 
@@ -87,7 +94,7 @@ def setup(tmp_path_factory):
     reference = tmp / "reference"
     code, out, err = communicate(sweep_process([config, "--out", reference], env))
     assert code == 0, err[-3000:]
-    assert "12 rollouts in 2 chunks of 6 over 1 device(s)" in err
+    assert "12 rollouts in 4 chunks of 3 over 1 device(s)" in err
     return config, env, reference
 
 
@@ -96,20 +103,27 @@ def read_table(path: Path) -> list[list[str]]:
         return list(csv.reader(f))
 
 
+def read_chunks(folder: Path) -> dict[str, np.ndarray]:
+    """Every array of the chunk files, the chunks concatenated in order."""
+    chunks = [dict(np.load(path)) for path in sorted((folder / "chunks").glob("chunk_*.npz"))]
+    assert chunks, folder
+    return {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
+
+
 def assert_same_results(out: Path, reference: Path, rtol: float = 0.0) -> int:
     """Tables and chunk files equal to the reference: byte for byte when rtol = 0, otherwise text
-    and integer fields exactly and floats within rtol. Returns the number of floats that differ."""
+    and integer fields exactly and floats within rtol (the chunk files' arrays concatenated, so
+    that differently sized chunks compare). Returns the number of floats that differ."""
     differ = 0
-    for chunk in sorted((reference / "chunks").glob("chunk_*.npz")):
-        with np.load(chunk) as a, np.load(out / "chunks" / chunk.name) as b:
-            assert a.files == b.files
-            for key in a.files:
-                x, y = a[key], b[key]
-                if rtol == 0.0 or x.dtype.kind in "biu":
-                    np.testing.assert_array_equal(x, y, err_msg=f"{chunk.name}: {key}")
-                else:
-                    np.testing.assert_allclose(y, x, rtol=rtol, atol=0, err_msg=f"{chunk.name}: {key}")
-                    differ += int(np.sum(x != y))
+    theirs, ours = read_chunks(reference), read_chunks(out)
+    assert sorted(ours) == sorted(theirs)
+    for key, x in theirs.items():
+        y = ours[key]
+        if rtol == 0.0 or x.dtype.kind in "biu":
+            np.testing.assert_array_equal(x, y, err_msg=key)
+        else:
+            np.testing.assert_allclose(y, x, rtol=rtol, atol=0, err_msg=key)
+            differ += int(np.sum(x != y))
     for name in TABLES:
         if rtol == 0.0 or not name.endswith(".csv"):
             assert (out / name).read_bytes() == (reference / name).read_bytes(), name
@@ -150,15 +164,17 @@ SHARDED = textwrap.dedent("""
 
 def test_sharded_over_two_devices_equals_one_device(setup, tmp_path):
     config, env, reference = setup
+    wider = tmp_path / "wider.toml"
+    wider.write_text(WIDER)
     env = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    proc = subprocess.Popen([sys.executable, "-c", SHARDED, str(config), str(tmp_path / "out")], cwd=REPO, env=env,
+    proc = subprocess.Popen([sys.executable, "-c", SHARDED, str(wider), str(tmp_path / "out")], cwd=REPO, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     code, out, err = communicate(proc)
     assert code == 0, err[-3000:]
     report = json.loads(out.strip().splitlines()[-1])
     assert report["code"] == 0 and report["devices"] == 2
-    # Both chunks ran with the batch axis split over the two devices, 3 rollouts each.
-    assert report["calls"] == [{"inputs": 2, "outputs": 2, "per_device": [3, 3]}] * 2
+    # Every chunk ran with the batch axis split over the two devices, 2 rollouts each.
+    assert report["calls"] == [{"inputs": 2, "outputs": 2, "per_device": [2, 2]}] * 3
     # Exact: each device runs the same per-rollout arithmetic on its half of the batch.
     assert_same_results(tmp_path / "out", reference)
 
@@ -178,8 +194,8 @@ def test_two_processes_on_localhost_equal_one_process(setup, tmp_path):
     (code0, out0, err0), (code1, out1, err1) = results
     assert code0 == 0, err0[-3000:]
     assert code1 == 0, err1[-3000:]
-    assert "process 0/2; 0 chunk(s) already done" in err0 and "6/6 rollouts" in err0  # chunk 0
-    assert "process 1/2; 0 chunk(s) already done" in err1 and "6/6 rollouts" in err1  # chunk 1
+    assert "process 0/2; 0 chunk(s) already done" in err0 and "6/6 rollouts" in err0  # two chunks each
+    assert "process 1/2; 0 chunk(s) already done" in err1 and "6/6 rollouts" in err1
     assert f"wrote {out / 'rollouts.csv'}" in out0 and out1 == ""  # process 0 alone writes the tables
     assert_same_results(out, reference)
 
@@ -214,19 +230,15 @@ def test_bad_distributed_flags_are_one_error_line(setup, tmp_path, flags, fragme
 
 
 def test_resume_on_more_devices_keeps_the_chunks_and_the_table(setup, tmp_path):
-    """A job started on 1 device with an odd chunk size (3) and resumed on 2 devices: the stored
-    chunk size is kept (each chunk padded to a multiple of the device count) and the tables are the
+    """The reference job (1 device, an odd chunk size: 3) resumed on 2 devices: the stored chunk
+    size is kept (each chunk padded to a multiple of the device count) and the tables are the
     reference's (rollouts.csv and the rest, byte for byte)."""
     config, env, reference = setup
-    odd = tmp_path / "odd.toml"
-    odd.write_text(CONFIG.replace("budget_mb = 0.5", "budget_mb = 0.2"))
     out = tmp_path / "out"
-    code, _, err = communicate(sweep_process([odd, "--out", out], env))
-    assert code == 0, err[-3000:]
-    assert "12 rollouts in 4 chunks of 3 over 1 device(s)" in err
+    shutil.copytree(reference, out)
     (out / "chunks" / "chunk_000003.npz").unlink()  # as if killed before the last chunk
     two = {**env, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    code, _, err = communicate(sweep_process([odd, "--out", out, "--resume"], two))
+    code, _, err = communicate(sweep_process([config, "--out", out, "--resume"], two))
     assert code == 0, err[-3000:]
     assert "12 rollouts in 4 chunks of 3 over 2 device(s); 3 chunk(s) already done" in err
     for name in TABLES:

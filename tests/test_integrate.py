@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import quadjax as q
-from conftest import as_floats, jit_rollout, preset, scenario
+from conftest import as_floats, jit_rollout, preset, scenario, short_run
 from quadjax.closed_loop import closed_loop_derivative, initial_state
 from quadjax.disturbances import disturbance_at
 from quadjax.integrate import euler_step, rk4_step
@@ -117,8 +117,10 @@ COMPARED = ("mse_x", "mse_y", "mse_z", "max_error_x", "max_error_y", "max_error_
 
 
 def _hover_d1_metrics():
+    # The options (and so, in float32, the compiled program) of test_control.py's
+    # test_measured_k_equals_oracle_k_on_z_and_yaw: the trajectory every 10 steps is not used here.
+    _, options = short_run(3.0, save_every=10)
     timing = q.make_timing(mse=(1.0, 3.0), horizon=3.0)
-    options = q.SimulationOptions(n_steps=3000)
     metrics, _ = jit_rollout(preset("IAIBSMC"), scenario("hover_d1"), jax.random.key(0), V, V, timing, options)
     return metrics
 

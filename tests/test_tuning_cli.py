@@ -25,7 +25,7 @@ def test_cli_tune_then_simulate_the_tuned_gains(tmp_path, capsys):
     simulate = tmp_path / "sim.toml"
     simulate.write_text(
         f'scenario = "hover_d1"\n[controller]\ngains_file = "{tmp_path / "tuned" / "tuned_gains.toml"}"\n'
-        '[integration]\nhorizon = 0.2\nsave_every = 0\n'
+        '[integration]\nhorizon = 0.2\nsave_every = 10\n'  # test_fs_faults' simulate config: one compiled program
         '[metrics]\nmse_window = [0.1, 0.2]\nstep_window = [0.0, 0.2]\nsteady_state_window = [0.1, 0.2]\n')
     assert main(["simulate", str(simulate), "--out", str(tmp_path / "sim")]) == 0
     assert (tmp_path / "sim" / "metrics.csv").is_file()
