@@ -1,6 +1,6 @@
 """The batching layer and the public entry points: N rollouts of ``quadjax.rollout`` side by side.
 
-    rollout            one vehicle, one gain set, one scenario, one seed (a batch of one)
+    rollout            one vehicle, one gain set, one scenario, one seed (a batch of one, padded to two)
     simulate_batch     all combinations of G gain sets, C scenarios, S seeds     -> (G, C, S)
     simulate_flat      N rollouts given gains, scenarios, seeds                  -> (N,)
     simulate_rollouts  N rollouts with everything per rollout (the engine's unit) -> (N,)
@@ -50,6 +50,13 @@ CHUNK = 1024
 # An accelerator runs one step of the whole batch as a few hundred kernels and needs large
 # batches to fill itself: there a chunk is this many rollouts per device (about 1.5 kB each).
 ACCELERATOR_CHUNK = 1 << 20
+
+
+# Rollouts per device at the least: a batch of one compiles to a differently simplified program
+# (XLA drops the unit batch dimension) that rounds differently in the last digit (measured: a peak
+# tilt of 24.25501 deg alone, 24.25503 in any batch of two or more), so a smaller batch is padded.
+# With it a rollout's numbers are the same whatever the batch, chunk or device count around it.
+MIN_PER_DEVICE = 2
 
 
 def _chunk_limit() -> int:
@@ -127,16 +134,17 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     above ``CHUNK`` rollouts per device (on CPU; ``ACCELERATOR_CHUNK`` on a GPU) runs as C equal chunks (``lax.map``) of a multiple of
     8 D rollouts, padded with copies of the last rollout (dropped from the results). Chunk c
     holds rollouts c, c + C, c + 2 C, ..., so a batch sharded over devices along N stays
-    sharded along every chunk.
+    sharded along every chunk. A device gets at least ``MIN_PER_DEVICE`` rollouts (a batch of one
+    is padded to two).
     """
     n = jax.tree_util.tree_leaves(p)[0].shape[0]
     devices = _batch_devices()
     d = len(devices) if devices else 1
     limit = _chunk_limit()
-    if d == 1 and n <= limit:
+    if d == 1 and MIN_PER_DEVICE <= n <= limit:
         return _chunk(p, dt, options)
     count = -(-n // (limit * d))
-    size = -(-n // (8 * d * count)) * 8 * d if count > 1 else -(-n // d) * d
+    size = -(-n // (8 * d * count)) * 8 * d if count > 1 else max(-(-n // d), MIN_PER_DEVICE) * d
     padded = count * size
 
     pad = lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], padded - n, axis=0)]) if padded > n else x
@@ -331,7 +339,8 @@ def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicl
 
 def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, model: Vehicle, timing: Timing,
             options: SimulationOptions, effects: fx.Effects | None = None):
-    """One closed-loop rollout: (metrics dict of scalars, trajectory or None), run as a batch of one.
+    """One closed-loop rollout: (metrics dict of scalars, trajectory or None), run as a batch of one
+    (padded to two: ``MIN_PER_DEVICE``, so its numbers equal those of the same rollout in any batch).
 
     key: the rollout's ``jax.random.key``. A rollout whose state turns non-finite, whose
     commands do, or that tilts past 90 degrees is frozen at its last valid state and flagged

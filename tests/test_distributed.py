@@ -9,9 +9,7 @@ reference resumed on 2 devices (its chunks of 3 padded to 4): the same program a
 module compiles two sweep programs. The comparison is exact (identical bytes of every table,
 identical arrays in the chunk files, concatenated where the chunking differs): a rollout's
 arithmetic is the same whichever device or process runs it. (``assert_same_results`` takes an
-rtol should a future partitioned program round differently. One rollout per device is a
-different program, which XLA may round differently in the last digit: measured 24.25501 against
-24.25503 for one peak tilt, so no test here runs 1 rollout per device.) The subprocesses share a
+rtol should a future partitioned program round differently.) The subprocesses share a
 persistent compilation cache. Every subprocess has a timeout and is killed with SIGKILL on
 expiry (JAX's distributed runtime catches SIGTERM).
 """

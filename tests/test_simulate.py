@@ -15,25 +15,13 @@ import quadjax as q
 from conftest import as_floats, assert_tree_allclose, index, jit_rollout, preset, scenario, short_run, stack
 
 V = q.PAPER_VEHICLE
-_, OPTIONS = short_run(0.5, save_every=50)
-
-
-def _timing():
-    """The module's Timing, built inside the float64 context (its dt sets the time dtype)."""
-    return short_run(0.5, save_every=50)[0]
-# Batching changes nothing mathematically, but XLA fuses and orders operations differently in the
-# batched program. In float32 those last-bit differences are amplified by the command filter
-# (omega_n^2 (theta_d - theta_f) with omega_n^2 = 4e4): measured within 0.5 s, up to 1.4e-2 in the
-# saved inputs (3e-3 relative on a small U_2) and 7e-4 on the peak inputs, a tolerance loose
-# enough to hide real errors. So this module runs in float64, where the measured worst differences
-# are 5e-12 (inputs), 3e-14 (positions), 1e-13 relative (metrics): 100x inside the tolerance.
-BATCH_RTOL, BATCH_ATOL = 1e-9, 1e-10
-
-
-@pytest.fixture(autouse=True)
-def _float64():
-    with jax.enable_x64(True):
-        yield
+TIMING, OPTIONS = short_run(0.5, save_every=50)
+# Batching changes nothing, to the bit, in float32 (the precision the jobs run in): every batch
+# gives each device at least two rollouts (``simulate.MIN_PER_DEVICE``; a lone rollout is padded),
+# and a batch of two or more rounds exactly like any other. (A batch of one compiled to a
+# different program: before the padding, up to 7.8e-3 apart in the saved inputs within 0.5 s,
+# float32 last-bit differences amplified by the command filter's omega_n^2 = 4e4.)
+BATCH_RTOL, BATCH_ATOL = 0.0, 0.0
 
 
 def _gain_sets():
@@ -49,7 +37,7 @@ SEEDS = np.array([3, 11], dtype=np.uint32)
 
 
 def _batch(gains, scenarios, seeds):
-    return q.simulate_batch(stack(*gains), stack(*scenarios), seeds, V, V, _timing(), OPTIONS)
+    return q.simulate_batch(stack(*gains), stack(*scenarios), seeds, V, V, TIMING, OPTIONS)
 
 
 def test_simulate_batch_equals_a_loop_of_rollouts():
@@ -60,7 +48,7 @@ def test_simulate_batch_equals_a_loop_of_rollouts():
     for i, g in enumerate(gains):
         for j, sc in enumerate(scenarios):
             for k, seed in enumerate(SEEDS):
-                alone = jit_rollout(g, sc, jax.random.key(seed), V, V, _timing(), OPTIONS)
+                alone = jit_rollout(g, sc, jax.random.key(seed), V, V, TIMING, OPTIONS)
                 batched = index(index((metrics, trajectory), i), j)
                 assert_tree_allclose(index(batched, k), alone, rtol=BATCH_RTOL, atol=BATCH_ATOL)
     # Teeth: the seeds, scenarios and gains each change the result.
@@ -77,15 +65,16 @@ def test_simulate_flat_is_simulate_batch_flattened():
         stack(*(gains[i] for i, _, _ in combos)),
         stack(*(scenarios[j] for _, j, _ in combos)),
         jnp.stack([SEEDS[k] for _, _, k in combos]),
-        V, V, _timing(), OPTIONS,
+        V, V, TIMING, OPTIONS,
     )
     rearranged = jax.tree_util.tree_map(lambda x: x.reshape(3, 2, 2, *x.shape[1:]), flat)
     assert_tree_allclose(rearranged, batched, rtol=BATCH_RTOL, atol=BATCH_ATOL)
 
 
-def test_jit_equals_eager():
+def test_jit_equals_eager(x64):
     """rollout traced and compiled by jit against the same Python run op by op (3 steps, every
-    one saved; eager runs each of the step's ~10,000 operations on its own, seconds a step)."""
+    one saved; eager runs each of the step's ~10,000 operations on its own, seconds a step), in
+    float64: XLA fuses and contracts the compiled program's arithmetic, eager does not."""
     timing, options = short_run(0.003, save_every=1)
     args = (preset("IAIBSMC"), scenario("hover_d6"), jax.random.key(5), V, V, timing, options)
     compiled = jit_rollout(*args)
@@ -139,7 +128,7 @@ def test_divergence_is_flagged_and_isolated():
             np.testing.assert_array_equal(frozen, np.broadcast_to(frozen[0], frozen.shape))
     for i, g in enumerate(gains):
         for k, seed in enumerate(SEEDS):
-            alone = jit_rollout(g, healthy, jax.random.key(seed), V, V, _timing(), OPTIONS)
+            alone = jit_rollout(g, healthy, jax.random.key(seed), V, V, TIMING, OPTIONS)
             assert_tree_allclose(index(index(index((metrics, trajectory), i), 0), k), alone, rtol=BATCH_RTOL, atol=BATCH_ATOL)
 
 
