@@ -1,7 +1,7 @@
 """The batch entry points: vmap against a loop, jit against eager, no recompilation, divergence flags.
 
-Every test here shares one static setting (``RUN``: 0.5 s at dt = 1e-3, trajectory every 50
-steps) so that ``simulate_batch``, ``simulate_flat`` and the jitted ``rollout`` each compile once.
+Every test here shares one static setting (``TIMING``, ``OPTIONS``: 0.5 s at dt = 1e-3,
+trajectory every 50 steps) so that ``simulate_batch``, ``simulate_flat`` and the jitted ``rollout`` each compile once.
 """
 
 from __future__ import annotations
@@ -9,7 +9,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 import quadjax as q
 from conftest import as_floats, assert_tree_allclose, index, jit_rollout, preset, scenario, short_run, stack
