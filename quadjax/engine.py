@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from quadjax.errors import ConfigError, FilesystemError
 from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
-from quadjax.simulate import SimulationOptions, Timing, as_columns, simulate_rollouts
+from quadjax.simulate import MIN_PER_DEVICE, SimulationOptions, Timing, as_columns, simulate_rollouts
 
 MANIFEST = "manifest.json"
 # Bytes a rollout needs while its chunk runs, per float of carried state: the carry itself, the four
@@ -107,7 +107,9 @@ def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, sav
     """Rollouts per chunk: the fewest chunks whose estimated memory fits the budget, as equal as
     one compiled shape allows (a multiple of the device count), so that the padded last chunk
     computes as few extra rollouts as possible (30,000 rollouts within room for 22,017 run as
-    2 chunks of 15,000, not 22,017 and a second 22,017 of which 14,034 are padding)."""
+    2 chunks of 15,000, not 22,017 and a second 22,017 of which 14,034 are padding). A device
+    gets at least ``simulate.MIN_PER_DEVICE`` rollouts of a chunk, what ``simulate.run`` would pad
+    a smaller share to anyway (so a budget with room for one rollout per device holds two)."""
     per_rollout = BYTES_PER_ROLLOUT + (4 * 40 * (n_steps // save_every) if save_every else 0)
     fit = int(memory_budget_mb * 2**20 // per_rollout)
     if fit < 1:
@@ -115,9 +117,9 @@ def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, sav
             f"memory.budget_mb ({memory_budget_mb}) is too small for one rollout "
             f"(about {per_rollout / 2**20:.2f} MB each); allowed: >= {math.ceil(per_rollout / 2**20 * 100) / 100}"
         )
-    fit = max(fit // n_devices, 1) * n_devices
+    fit = max(fit // n_devices, MIN_PER_DEVICE) * n_devices
     chunks = math.ceil(max(n_rollouts, 1) / fit)
-    return math.ceil(math.ceil(max(n_rollouts, 1) / chunks) / n_devices) * n_devices
+    return max(math.ceil(math.ceil(max(n_rollouts, 1) / chunks) / n_devices), MIN_PER_DEVICE) * n_devices
 
 
 def initialize_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None) -> None:

@@ -124,7 +124,11 @@ def test_chunk_size_from_memory_budget():
     assert chunk_size_for(10, 100.0, 4) == 12  # one chunk for 4 devices (2 padded), not 8 and a padded 8
     assert chunk_size_for(20, 1.0, 1) == 10  # room for 16: two equal chunks, not 16 and a padded 16
     assert chunk_size_for(30_000, 22_017.5 * engine.BYTES_PER_ROLLOUT / 2**20, 2) == 15_000  # room for 22,017
-    assert chunk_size_for(3, 100.0, 4) == 4  # one padded chunk that still fills every device
+    assert chunk_size_for(3, 100.0, 4) == 8  # one padded chunk, two rollouts per device (simulate.MIN_PER_DEVICE)
+    assert chunk_size_for(1, 100.0, 1) == 2  # what simulate.run pads a lone rollout to
+    # Room for one rollout per device holds two (run would pad each share to two anyway): 6 rollouts
+    # on 4 devices are one chunk of 8, not two chunks of 4 that run pads to 8 each.
+    assert chunk_size_for(6, 1.5 * engine.BYTES_PER_ROLLOUT * 4 / 2**20, 4) == 8
     with_trajectory = chunk_size_for(10_000, 1.0, 1, save_every=10, n_steps=10_000)
     assert 1 <= with_trajectory < per_mb  # a stored trajectory costs memory too
     with pytest.raises(ConfigError, match=r"memory\.budget_mb \(0\.01\) is too small for one rollout"):
