@@ -48,13 +48,10 @@ def pytest_configure(config):
 
     jax.monitoring.register_event_duration_secs_listener(on_duration)
 
-    importlib.import_module("quadjax.rollout")
-    rollout = sys.modules["quadjax.rollout"]  # (quadjax.rollout the attribute is the function)
+    rollout = importlib.import_module("quadjax.rollout")  # the module (``quadjax.rollout`` the attribute is the function)
     original = rollout.scan
 
     def scan(step_fn, carry0, options):
-        import jax
-
         static = re.sub(r"n_steps=\d+, save_every=\d+, ", "", repr(options))
         shapes = sorted({f"{x.dtype}{tuple(x.shape)}" for x in jax.tree_util.tree_leaves(carry0)})
         _rows.append(("program", _current["test"], static, str(options.n_steps), str(options.save_every), " ".join(shapes)))
@@ -78,13 +75,12 @@ def report(folder: Path) -> None:
     per_test = collections.defaultdict(collections.Counter)
     programs = []
     for path in sorted(folder.glob("events_*.tsv")):
-        worker = path.stem.split("_", 1)[1]
         for line in path.read_text().splitlines():
             kind, test, *rest = line.split("\t")
             if kind == "event":
                 per_test[test][rest[0]] += float(rest[1])
             else:
-                programs.append((worker, test, *rest))
+                programs.append(tuple(rest))
     total = collections.Counter()
     per_module = collections.defaultdict(collections.Counter)
     for test, seconds in per_test.items():
@@ -98,7 +94,7 @@ def report(folder: Path) -> None:
     print("\ntests by XLA compilation:")
     for test, s in sorted(per_test.items(), key=lambda kv: -kv[1]["compile"])[:15]:
         print(f"  {s['compile']:7.1f} {s['trace']:6.1f} {s['lower']:6.1f}  {test}")
-    distinct = {(static, n, every, shapes) for _, _, static, n, every, shapes in programs}
+    distinct = set(programs)
     without_horizon = {(static, every != "0", shapes) for static, n, every, shapes in distinct}
     print(f"\nrollout time loops traced: {len(programs)}; distinct programs {len(distinct)}, "
           f"{len(without_horizon)} if the horizon were traced; {len({p[0] for p in distinct})} distinct option sets")
