@@ -103,7 +103,7 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
         memory.temp_size_in_bytes + memory.argument_size_in_bytes + memory.output_size_in_bytes
     )
     columns = jax.device_put(q.simulate.as_columns(args))  # the arguments as simulate_flat passes them
-    run = lambda: jax.block_until_ready(compiled(*columns))
+    run = lambda: jax.block_until_ready(compiled(*columns, options=options))
     start = time.perf_counter()
     metrics, _ = run()
     first_s = time.perf_counter() - start

@@ -30,6 +30,7 @@ from quadjax import _trig
 from quadjax.dynamics import PlantState, tilt_cosine
 from quadjax.params import Vehicle
 from quadjax.references import ReferenceSample
+from quadjax.tree import register_options
 
 K_ESTIMATES = ("measured", "oracle")
 ATTITUDE_DERIVATIVES = ("filter", "zero")
@@ -64,9 +65,12 @@ def make_gains(**values) -> Gains:
     return Gains(**fields, delta=jnp.asarray(values["delta"], dtype=float))
 
 
+@register_options("tilt_limit")
 @dataclasses.dataclass(frozen=True)
 class ControllerOptions:
-    """Choices the paper leaves open (NOTES.md sections 2-4). Static: a change recompiles.
+    """Choices the paper leaves open (NOTES.md sections 2-4). A change recompiles, except of
+    ``tilt_limit``, which is traced where the options are a traced argument (``tree.register_options``;
+    the simulate entry points take them so).
 
     k_estimate: ``"measured"`` (default) rebuilds K = int (d - D_hat) dt from measured signals
         along the closed loop (NOTES.md section 2); ``"oracle"`` integrates the simulator's true d.
@@ -210,8 +214,9 @@ def control(
     thrust = -model.mass * (accel_z - model.gravity) / tilt_cosine(q[3:])
     # x and y loops, eqs. (33)-(34): virtual inputs u_x = m a_x / U_1, u_y = m a_y / U_1.
     virtual_x, virtual_y = model.mass * accel_x / thrust, model.mass * accel_y / thrust
+    tilt_limit = jnp.asarray(options.tilt_limit, accel_x.dtype)
     desired = tuple(
-        jnp.clip(angle, -options.tilt_limit, options.tilt_limit)
+        jnp.clip(angle, -tilt_limit, tilt_limit)
         for angle in _desired_angles(virtual_x, virtual_y, reference.position[3])
     )
 

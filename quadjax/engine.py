@@ -261,11 +261,12 @@ def chunk_path(out: Path, index: int) -> Path:
 
 
 @functools.lru_cache(maxsize=8)
-def _with_trajectory(trajectory: Callable, options: SimulationOptions):
+def _with_trajectory(trajectory: Callable):
     """``simulate_rollouts`` and ``trajectory`` of its stored trajectory in one compiled function
-    (cached, so that every run of the same job shape reuses the compilation)."""
+    (cached, so that every run of the same job shape reuses the compilation; the options are a
+    traced argument, as in ``simulate_rollouts``)."""
 
-    def run(inputs, timing):
+    def run(inputs, timing, options):
         metrics, saved = simulate_rollouts(*inputs[:5], timing, options, *inputs[5:])
         return metrics, trajectory(saved)
 
@@ -281,7 +282,7 @@ def make_runner(job: Job, chunk_size: int):
     # (the stored chunk size is kept, so that the chunk files stay the same).
     batch = -(-chunk_size // len(devices)) * len(devices)
 
-    traced = _with_trajectory(job.trajectory, job.options) if job.trajectory is not None else None
+    traced = _with_trajectory(job.trajectory) if job.trajectory is not None else None
 
     def run(indices: np.ndarray) -> dict:
         padded = np.concatenate([indices, np.full(batch - len(indices), indices[-1])])
@@ -290,7 +291,7 @@ def make_runner(job: Job, chunk_size: int):
             metrics, _ = simulate_rollouts(*inputs[:5], job.timing, job.options, *inputs[5:])
             extra = {}
         else:
-            metrics, extra = traced(inputs, job.timing)
+            metrics, extra = traced(inputs, job.timing, job.options)
         keep = (*job.keep, "diverged", "divergence_time")
         kept = {name: np.asarray(metrics[name])[: len(indices)] for name in keep}
         kept.update({name: np.asarray(value)[: len(indices)] for name, value in extra.items()})

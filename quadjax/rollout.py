@@ -34,15 +34,20 @@ from quadjax.integrate import INTEGRATORS
 from quadjax.metrics import MetricWindows, ReportMetrics, Sample
 from quadjax.params import Vehicle
 from quadjax.references import reference_at
+from quadjax.tree import register_options
 
 DIVERGENCE_POSITION_ERROR = 10.0
 """m: the default fly-away bound. Ten times the 1 m hover step and twice the ellipse's 5 m
 amplitude (eq. 47): no rollout that still flies its reference comes near it, while one that
 drifts away (2 km at 76 deg of tilt was seen, finite and upright) no longer enters a mean."""
 
+@register_options("controller", "divergence_position_error")
 @dataclasses.dataclass(frozen=True)
 class SimulationOptions:
-    """Static settings of a rollout (hashable; a change recompiles).
+    """Settings of a rollout (hashable). A change recompiles, except of the numbers that the
+    program only computes with, ``divergence_position_error`` and ``controller.tilt_limit``: the
+    options are a pytree with those as leaves (``tree.register_options``), and the jitted entry
+    points (``quadjax.simulate``, the engine, the tuning problem) take them as a traced argument.
 
     n_steps: number of integration steps (horizon = n_steps * dt).
     save_every: store the state every this many steps for plots; 0 stores nothing.
@@ -240,7 +245,8 @@ def finish_step(carry: Carry, step, p: Params, dt, options: SimulationOptions, p
     )
     updated = accumulator(options).update(carry.metrics, sample, p.windows, dt)
     # The new position against the step's reference at t_k: a reference moves << the bound in dt.
-    away = jnp.sum((proposed.plant.position[:3] - out.reference.position[:3]) ** 2) > options.divergence_position_error**2
+    bound = jnp.asarray(options.divergence_position_error, plant.position.dtype)
+    away = jnp.sum((proposed.plant.position[:3] - out.reference.position[:3]) ** 2) > bound**2
     bad = ~_finite_sum((proposed, commanded, out.applied)) | (tilt_cosine(proposed.plant.position[3:]) <= 0.0) | away
     diverged = carry.diverged | bad
     keep = lambda old, new: jnp.where(diverged, old, new)

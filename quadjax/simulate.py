@@ -15,11 +15,13 @@ components (``_split``), so each is one contiguous array over the batch and ever
 emits is elementwise with unit stride (benchmarks/README.md: 3x over vmap of scan). The jitted
 entry points receive the per-rollout vectors already split (``Columns``), so the program does
 not copy them into place before its time loop (benchmarks/bench_compile.py). A program compiled
-ahead of time, ``simulate_flat.lower(*args, options=...).compile()``, is called with
-``as_columns(args)``.
+ahead of time, ``simulate_flat.lower(*args, options=options).compile()``, is called with
+``as_columns(args)`` and ``options=options`` (any options of the same structure).
 
-Horizon (``n_steps``), ``save_every`` and the options are static; gains, scenarios, seeds,
-vehicles, dt and metric windows are traced, so changing them does not recompile.
+Horizon (``n_steps``), ``save_every`` and the options' structure are static; gains, scenarios,
+seeds, vehicles, dt, metric windows and the options' numbers (``controller.tilt_limit``,
+``divergence_position_error``: the entry points take the options as a traced pytree,
+``tree.register_options``) are traced, so changing them does not recompile.
 """
 
 from __future__ import annotations
@@ -296,7 +298,7 @@ class jit_by_columns:
 
 
 # Not by columns: its grid broadcasts each component to the N rollouts in a loop of its own either way.
-@functools.partial(jax.jit, static_argnames=("options",))
+@jax.jit
 def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
 
@@ -319,7 +321,7 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     return jax.tree_util.tree_map(unflat, metrics), (None if saved is None else jax.tree_util.tree_map(unflat, saved))
 
 
-@functools.partial(jit_by_columns, static_argnames=("options",))
+@jit_by_columns
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N."""
     n = jnp.shape(seeds)[0]
@@ -327,7 +329,7 @@ def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, mo
     return run(p, timing.dt, options)
 
 
-@functools.partial(jit_by_columns, static_argnames=("options",))
+@jit_by_columns
 def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: Vehicle, timing: Timing, options: SimulationOptions,
                       effects: fx.Effects | None = None):
     """N independent rollouts with everything per rollout: gains, scenarios, seeds, simulated

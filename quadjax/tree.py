@@ -1,6 +1,9 @@
-"""Pytree utilities: stack a list of pytrees, index a batched one, broadcast one to a batch, tie zeros to a tree."""
+"""Pytree utilities: stack a list of pytrees, index a batched one, broadcast one to a batch, tie zeros to a tree,
+register an options dataclass with traced fields."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -55,3 +58,39 @@ def tied_to(tree, source):
     firsts = [jnp.ravel(x)[0] for x in jax.tree_util.tree_leaves(source) if floating(x) and jnp.size(x)]
     zero = jnp.where(False, sum(firsts, jnp.zeros((), jnp.result_type(float))), 0.0)
     return jax.tree_util.tree_map(lambda x: x + zero.astype(x.dtype) if floating(x) else x, tree)
+
+
+def register_options(*traced: str):
+    """Class decorator: a frozen options dataclass as a pytree whose fields named in ``traced``
+    are its leaves and whose other fields are its static structure.
+
+    Passed to ``jax.jit`` as an ordinary (not static) argument, such options compile once per
+    structure: a change of a traced field (a number the program only computes with, such as a
+    bound) reuses the compiled program, a change of any other field compiles a new one. Passed as
+    a static argument they still hash and compare as the dataclass does. The leaves are rebuilt
+    into an instance without ``__init__`` (they may be tracers), so validation runs only where a
+    user constructs the options.
+    """
+
+    def register(cls):
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = [n for n in traced if n not in names]
+        if unknown:
+            raise ValueError(f"{cls.__name__} has no field(s) {unknown}")
+        static = tuple(n for n in names if n not in traced)
+
+        def flatten_with_keys(options):
+            return (tuple((jax.tree_util.GetAttrKey(n), getattr(options, n)) for n in traced),
+                    tuple(getattr(options, n) for n in static))
+
+        def unflatten(structure, leaves):
+            options = object.__new__(cls)
+            for name, value in (*zip(static, structure), *zip(traced, leaves)):
+                object.__setattr__(options, name, value)
+            return options
+
+        flatten = lambda options: (tuple(getattr(options, n) for n in traced), tuple(getattr(options, n) for n in static))
+        jax.tree_util.register_pytree_with_keys(cls, flatten_with_keys, unflatten, flatten)
+        return cls
+
+    return register

@@ -73,8 +73,9 @@ def pytest_collection_modifyitems(config, items):
 PRESETS = ("AIBC", "IAIBC", "IAIIBC", "IAIBSMC")
 """The four controllers of Table II, in the paper's order."""
 
-jit_rollout = jax.jit(q.rollout, static_argnames=("options",))
-"""``rollout`` jitted once for the whole session, so files that share options share compilations."""
+jit_rollout = jax.jit(q.rollout)
+"""``rollout`` jitted once for the whole session, so files that share options share compilations (the
+options are a traced argument, as in ``simulate_flat``: their numbers do not recompile)."""
 
 
 def stack(*trees):

@@ -34,7 +34,10 @@ def _run(bound: float, mse=(0.0, 4.0)):
 
 def test_a_fly_away_rollout_is_flagged():
     assert DIVERGENCE_POSITION_ERROR == 10.0
-    flagged, free = _run(DIVERGENCE_POSITION_ERROR), _run(1e6)
+    flagged = _run(DIVERGENCE_POSITION_ERROR)
+    compiled = q.simulate_batch._cache_size()
+    free = _run(1e6)
+    assert q.simulate_batch._cache_size() == compiled, "the bound is traced: one program flies both"
     # Without the rule the rollout is finite and upright, and ends more than 10 m from its setpoint.
     assert not free["diverged"] and free["max_error_x"] > 10.0 and free["peak_tilt"] < 60.0
     # With it: flagged when the error passes 10 m (about 2.8 s in), frozen at its last state within the bound.

@@ -6,6 +6,8 @@ trajectory every 50 steps) so that ``simulate_batch``, ``simulate_flat`` and the
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -84,8 +86,9 @@ def test_jit_equals_eager(x64):
 
 
 def test_second_call_does_not_recompile():
-    """New gain values, seeds and disturbance amplitudes are traced data: no new compilation.
-    A changed static option does compile (so the counter can catch a recompilation)."""
+    """New gain values, seeds, disturbance amplitudes, tilt limit and fly-away bound are traced
+    data: no new compilation. A changed static option does compile (so the counter can catch a
+    recompilation)."""
     gains, scenarios = _gain_sets(), _scenarios()
     jax.block_until_ready(_batch(gains, scenarios, SEEDS))
     compiled = q.simulate_batch._cache_size()
@@ -97,9 +100,31 @@ def test_second_call_does_not_recompile():
     assert q.simulate_batch._cache_size() == compiled
     assert not np.allclose(other[0]["mse_x"], _batch(gains, scenarios, SEEDS)[0]["mse_x"])
     assert q.simulate_batch._cache_size() == compiled
+    limited = dataclasses.replace(OPTIONS, controller=dataclasses.replace(OPTIONS.controller, tilt_limit=0.05),
+                                  divergence_position_error=0.5)
+    tilted = q.simulate_batch(stack(*gains), stack(*scenarios), SEEDS, V, V, TIMING, limited)[0]
+    assert q.simulate_batch._cache_size() == compiled
+    # The values reach the program: a 3 deg cap holds the peak tilt down, a 0.5 m bound flags the 1 m steps.
+    base = _batch(gains, scenarios, SEEDS)[0]
+    assert np.all(np.asarray(tilted["peak_tilt"]) < np.asarray(base["peak_tilt"]))
+    assert np.all(np.asarray(tilted["diverged"])) and not np.any(np.asarray(base["diverged"]))
     timing, options = short_run(0.01)
     q.simulate_batch(stack(*gains), stack(*scenarios), SEEDS, V, V, timing, options)
     assert q.simulate_batch._cache_size() == compiled + 1
+
+
+def test_options_are_pytrees_of_their_numbers():
+    """The options' traced numbers are their leaves; every other field is their structure, so a
+    changed static field is a different program (jit's cache key) and a rebuilt copy is equal."""
+    options = q.SimulationOptions(n_steps=7, controller=q.ControllerOptions(tilt_limit=0.3), divergence_position_error=7.0)
+    leaves, structure = jax.tree_util.tree_flatten(options)
+    assert leaves == [0.3, 7.0]
+    rebuilt = jax.tree_util.tree_unflatten(structure, leaves)
+    assert rebuilt == options and hash(rebuilt) == hash(options)
+    assert jax.tree_util.tree_structure(dataclasses.replace(options, divergence_position_error=3.0)) == structure
+    assert jax.tree_util.tree_structure(dataclasses.replace(options, n_steps=8)) != structure
+    k_oracle = dataclasses.replace(options, controller=q.ControllerOptions(k_estimate="oracle", tilt_limit=0.3))
+    assert jax.tree_util.tree_structure(k_oracle) != structure
 
 
 def _all_finite(tree) -> bool:

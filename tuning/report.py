@@ -44,6 +44,7 @@ from tuning.loss import LossWindows, flat_rollouts, loss_options
 
 PAPER_MODEL = ControllerOptions()  # the paper's model: no rotor limits, no tilt limit beyond asin's range
 RESPONSE_SCENARIOS = ("hover_d1", "hover_d6")
+_flat_rollouts = jax.jit(flat_rollouts)  # one jit for every report: the options are a traced argument
 TRACKING_FIGURES = ("ellipse_d6", "spiral_d6")
 
 
@@ -92,7 +93,7 @@ def evaluate(cfg: TuningConfig, gains: dict, scenarios, options: ControllerOptio
         terms = dataclasses.replace(cfg.terms, rotor_speed_bounds=rotor_limits)
         options_r = loss_options(n_steps, options, terms, rotor_chain=rotor_limits is not None, save_every=every,
                                  divergence_position_error=cfg.divergence_position_error)
-        per = jax.jit(flat_rollouts, static_argnames=("options",))(
+        per = _flat_rollouts(
             stack([pick(l, s) for l, s, _ in items]), stack([specs[s].scenario for _, s, _ in items]),
             LossWindows(jnp.asarray(windows, dtype=float), jnp.asarray(windows, dtype=float)),
             jnp.asarray([seed for _, _, seed in items], dtype=jnp.uint32), vehicle_with_limits(rotor_limits), PAPER_VEHICLE,
