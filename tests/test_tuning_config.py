@@ -32,7 +32,9 @@ def test_default_job_matches_the_issue():
     assert cfg.rotor_limits is not None and hover_speed < cfg.rotor_limits[1] < 2 * hover_speed
     assert math.degrees(opts.tilt_limit) < 90.0
     assert cfg.terms.actuator_weight > 0 and cfg.terms.tilt_weight > 0
-    assert cfg.optimizer.steps <= 200 and cfg.optimizer.name == "adam"
+    # Fewer training rollouts than the issue's hand-narrowed Sobol search used (25,360).
+    assert cfg.optimizer.steps * cfg.optimizer.population * cfg.batch < 25_360
+    assert cfg.optimizer.search_dt >= cfg.dt
     # Every tuned gain starts inside its bounds at its Table II value.
     assert cfg.spec.within_bounds(cfg.spec.initial())
 
@@ -71,6 +73,12 @@ CASES = {
     "actuator penalty without limits": (lambda t: [t["limits"].pop(k) for k in ("rotor_speed_min", "rotor_speed_max")],
                                         "loss.actuator_weight"),
     "segment in forward mode": (lambda t: t["gradient"].update({"segment": 100}), "gradient.segment"),
+    "search_dt below dt": (lambda t: t["optimizer"].update({"search_dt": 0.0005}), "optimizer.search_dt (0.0005 s) must be >= integration.dt"),
+    "search_dt negative": (lambda t: t["optimizer"].update({"search_dt": -0.002}), "optimizer.search_dt"),
+    "search_dt not dividing the horizon": (lambda t: t["optimizer"].update({"search_dt": 0.007}), "must divide integration.horizon"),
+    "search_dt against the noise hold": (lambda t: t["optimizer"].update({"search_dt": 0.003}), "optimizer.search_dt (0.003 s): scenarios/hover_d6.disturbance.noise_hold"),
+    "search_dt on a population job": (lambda t: t.update({"optimizer": {"method": "population", "search_dt": 0.002}}),
+                                      "optimizer.search_dt applies to method"),
 }
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -172,6 +173,20 @@ def test_cmaes_resume_equals_an_uninterrupted_run(tmp_path):
     problem = _shared_problem(cfg)  # the shapes of the baselines test above: nothing new to compile
     _, _, lines = _killed_and_resumed(run_search, cfg, problem, tmp_path)
     assert any("resuming" in line and "round 2" in line for line in lines)
+
+
+def test_search_dt_scores_the_rounds_at_the_coarser_step():
+    """With ``optimizer.search_dt`` a search scores its rounds on the same job's rollouts at that
+    step, bit for bit (notebook 03's small job compiles the same program), not at integration.dt,
+    where the selection, validation and report (``evaluate_many``, unchanged) stay."""
+    coarse = parse_tuning(tiny_table(optimizer={**_search("cmaes", steps=2), "search_dt": 0.002}), "tiny")
+    at_coarse_dt = parse_tuning(tiny_table(optimizer=_search("cmaes", steps=2), integration={"dt": 0.002}), "tiny")
+    u = jnp.stack([coarse.spec.initial()] * 4)
+    seeds = jnp.broadcast_to(jnp.asarray(coarse.train_seeds[:2], jnp.uint32), (4, 2))
+    searched = Problem(coarse).search_many(u, seeds)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, searched, Problem(at_coarse_dt).evaluate_many(u, seeds))
+    fine = _shared_problem(coarse).evaluate_many(u, seeds)  # the baselines test's program, at 1 ms
+    assert not np.array_equal(np.asarray(searched[0]), np.asarray(fine[0]))
 
 
 def _search(method: str, steps: int) -> dict:

@@ -345,6 +345,8 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         horizon=read_number(report, "horizon", "report", 0.0, positive=True) if "horizon" in report else None,
     )
     random_inputs = _parse_random_inputs(table, dt, (*train, *validation, *test))
+    if optimizer.search_dt:
+        _check_search_dt(optimizer.search_dt, dt, horizon, specs, random_inputs)
     determining = {k: table.get(k) for k in ("controller", "scenario", "options", "limits", "integration", "metrics", "parameters",
                                              "loss", "seeds", "optimizer", "gradient")}
     # A robust job's blocks (only when given, so that a nominal job's fingerprint stays as it was).
@@ -360,6 +362,23 @@ def parse_tuning(table: dict, name: str = "job", base_dir: Path = Path("."), max
         report=rep, fingerprint=fingerprint, source=table, n_rollouts=n_rollouts,
         divergence_position_error=limits.divergence_position_error, random_inputs=random_inputs,
     )
+
+
+def _check_search_dt(search_dt: float, dt: float, horizon: float, specs, random_inputs) -> None:
+    """``optimizer.search_dt``: a coarser step for the search's training rollouts (selection and
+    report stay at integration.dt), a whole number of steps per horizon and per noise hold."""
+    if search_dt < dt:
+        raise ConfigError(f"optimizer.search_dt ({search_dt} s) must be >= integration.dt ({dt} s): it coarsens the search's rollouts")
+    steps = round(horizon / search_dt)
+    if steps < 1 or abs(steps * search_dt - horizon) > 1e-9 * max(horizon, 1.0):
+        raise ConfigError(f"optimizer.search_dt ({search_dt} s) must divide integration.horizon ({horizon} s) into whole steps")
+    try:
+        check_scenario_holds(specs, search_dt)
+    except ConfigError as exc:
+        raise ConfigError(f"optimizer.search_dt ({search_dt} s): {exc}") from None
+    if random_inputs is not None:
+        raise ConfigError("optimizer.search_dt is not available for a robust job (its drawn delays are whole steps of integration.dt); "
+                          "remove it or the uncertainty blocks")
 
 
 def _parse_random_inputs(table: dict, dt: float, seeds: tuple):

@@ -20,6 +20,7 @@ a resumed job needs to reach the same result as an uninterrupted one.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import math
@@ -84,6 +85,13 @@ class Problem:
         self.value_and_grad = self._with_draws(jax.jit(self._value_and_grad))
         self.evaluate = self._with_draws(jax.jit(self._evaluate))
         self.evaluate_many = self._with_draws(jax.jit(jax.vmap(self._evaluate, in_axes=(0, 0, None))))  # candidates (K, P), seeds (K, S)
+        # The gradient-free searches score their rounds at optimizer.search_dt (a coarser, cheaper
+        # step; selection, validation and the report stay at dt): ``search_many``.
+        self._search_many = None
+        if cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt:
+            self.search_dt = jnp.asarray(cfg.optimizer.search_dt, dtype=float)
+            self.search_options = dataclasses.replace(self.eval_options, n_steps=round(cfg.horizon / cfg.optimizer.search_dt))
+            self._search_many = self._with_draws(jax.jit(jax.vmap(self._search, in_axes=(0, 0, None))))
 
     def _with_draws(self, jitted):
         """``f(u, seeds)`` of a function jitted as ``f(u, seeds, draws)``; a robust job's seeds are checked first."""
@@ -95,11 +103,17 @@ class Problem:
 
         return call
 
+    def search_many(self, u, seeds):
+        """``evaluate_many`` at ``optimizer.search_dt`` (the rounds of a Sobol or CMA-ES search): the
+        same rollouts at the coarser step, or ``evaluate_many`` itself when there is none."""
+        return (self._search_many or self.evaluate_many)(u, seeds)
+
     def gains(self, u) -> Gains:
         return self.spec.to_gains(u, self.base)
 
-    def _loss(self, u, seeds, options, vehicle, draws):
-        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, self.dt, options,
+    def _loss(self, u, seeds, options, vehicle, draws, dt=None):
+        dt = self.dt if dt is None else dt
+        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, dt, options,
                           draws)
 
     def _value_and_grad(self, u, seeds, draws):
@@ -115,6 +129,9 @@ class Problem:
 
     def _evaluate(self, u, seeds, draws):
         return self._loss(u, seeds, self.eval_options, self.vehicle, draws)
+
+    def _search(self, u, seeds, draws):
+        return self._loss(u, seeds, self.search_options, self.vehicle, draws, self.search_dt)
 
 
 # --- optax -----------------------------------------------------------------------------------------
@@ -412,7 +429,9 @@ def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None 
         sys.stdout.flush()  # progress of a long job shows up at once in a log file too
 
     method = cfg.optimizer.method
+    coarse = cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt
     flushed(f"tune: method {method}, at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
-            f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps"
+            + (f"(the search's: {round(cfg.horizon / cfg.optimizer.search_dt):,} steps of {cfg.optimizer.search_dt:g} s) " if coarse else "")
+            + f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps"
             + (f", population {cfg.optimizer.population})" if method != "gradient" else ")"))
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)

@@ -13,10 +13,12 @@ OPTIMIZERS = ("adam", "adamw", "sgd", "rmsprop", "adabelief")
 SCHEDULES = ("constant", "cosine", "exponential", "warmup_cosine")
 OPTIMIZER_KEYS = ("method", "name", "learning_rate", "schedule", "final_fraction", "decay_rate", "warmup_steps", "momentum",
                   "weight_decay", "clip_norm", "steps", "validate_every", "patience", "min_improvement",
-                  "population", "halving_every", "survivors", "cull_seeds", "screen", "starts_files", "sobol_seed", "sigma")
+                  "population", "halving_every", "survivors", "cull_seeds", "screen", "starts_files", "sobol_seed", "sigma",
+                  "search_dt")
 METHODS = ("gradient", "population", "sobol", "cmaes")
 """gradient: one start, optax (tuning.job); population: K starts at once with successive halving
 (tuning.population); sobol, cmaes: the gradient-free baselines (tuning.search), same accounting."""
+SEARCH_METHODS = ("sobol", "cmaes")
 POPULATION_KEYS = ("population", "halving_every", "survivors", "cull_seeds", "screen", "starts_files", "sobol_seed", "sigma")
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +46,7 @@ class OptimizerConfig:
     starts_files: tuple = ()  # population: gains files (paths) that are starts too
     sobol_seed: int = 0  # scrambling of the Sobol sequence (population starts, sobol); cmaes: its key
     sigma: float = 0.3  # cmaes: initial step size as a fraction of the u box
+    search_dt: float = 0.0  # sobol, cmaes: s, the integration step of the search's training rollouts; 0: integration.dt
 
 
 def _starts_files(table: dict, where: str, base_dir: Path) -> tuple:
@@ -69,6 +72,9 @@ def parse_optimizer(table: dict, where: str = "optimizer", base_dir: Path = Path
             if key in table:
                 raise ConfigError(f"{where}.{key} applies to method = \"population\", \"sobol\" or \"cmaes\"; "
                                   f"this job has method = \"gradient\"")
+    if "search_dt" in table and method not in SEARCH_METHODS:
+        raise ConfigError(f"{where}.search_dt applies to method = \"sobol\" or \"cmaes\" (forward rollouts only); "
+                          f"this job has method = {show(method)}")
     steps = read_int(table, "steps", where, d.steps, minimum=1, maximum=MAX_STEPS_OPTIMIZER, what="(optimiser steps)")
     population = read_int(table, "population", where, d.population, minimum=1, maximum=4096, what="(starts or candidates)")
     cfg = OptimizerConfig(
@@ -82,6 +88,7 @@ def parse_optimizer(table: dict, where: str = "optimizer", base_dir: Path = Path
         starts_files=_starts_files(table, where, base_dir),
         sobol_seed=read_int(table, "sobol_seed", where, d.sobol_seed, maximum=MAX_SEED),
         sigma=read_number(table, "sigma", where, d.sigma, positive=True, maximum=10.0),
+        search_dt=read_number(table, "search_dt", where, d.search_dt, positive=True) if "search_dt" in table else d.search_dt,
         name=read_choice(table, "name", where, OPTIMIZERS, d.name),
         learning_rate=read_number(table, "learning_rate", where, d.learning_rate, positive=True),
         schedule=read_choice(table, "schedule", where, SCHEDULES, d.schedule),

@@ -320,7 +320,9 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
         f"divergence {cfg.terms.divergence_weight:g}, CVaR fraction {cfg.terms.cvar_fraction:g}; "
         f"training rollouts {'with' if cfg.train_saturation else 'without'} rotor saturation",
         f"- limits: {limits}",
-        f"- rollouts: {cfg.horizon:g} s at dt = {cfg.dt:g} s ({cfg.n_steps} steps), {cfg.gradient}-mode gradients",
+        f"- rollouts: {cfg.horizon:g} s at dt = {cfg.dt:g} s ({cfg.n_steps} steps), {cfg.gradient}-mode gradients"
+        + (f"; the search's training rollouts at dt = {cfg.optimizer.search_dt:g} s (selection and held-out at {cfg.dt:g} s)"
+           if cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt else ""),
         f"- seeds: {len(cfg.train_seeds)} training (minibatch {cfg.batch}), {len(cfg.validation_seeds)} validation, "
         f"{len(cfg.test_seeds)} held-out test",
         f"- optimiser: {cfg.optimizer.name}, learning rate {cfg.optimizer.learning_rate:g} ({cfg.optimizer.schedule}), "

@@ -136,7 +136,7 @@ def _run_search(cfg, out, *, resume, log, on_step, problem, report):
             inside = np.clip(z, 0.0, 1.0)
             u, score_u = lo + (hi - lo) * inside, None
         seeds = jnp.broadcast_to(jnp.asarray(step_seeds(cfg, step)[:cfg.batch]), (K, cfg.batch))
-        loss, per = problem.evaluate_many(jnp.asarray(u), seeds)
+        loss, per = problem.search_many(jnp.asarray(u), seeds)
         loss = np.asarray(loss, float)
         if method == "cmaes":
             fitness = np.where(np.isfinite(loss), loss, 1e6) + np.sum((z - inside) ** 2, axis=1)
