@@ -309,6 +309,7 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
 
 def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=None, selection=None) -> str:
     opts = cfg.controller_options
+    search = cfg.optimizer.method in ("sobol", "cmaes")  # gradient-free: no optimiser, learning rate or gradients
     lines = [f"# Tuning report: {cfg.name}", "", cfg.description, ""]
     limits = (f"rotor speeds in [{cfg.rotor_limits[0]:g}, {cfg.rotor_limits[1]:g}] rad/s" if cfg.rotor_limits
               else "no rotor limits") + f", commanded tilt within {math.degrees(opts.tilt_limit):g} deg"
@@ -320,16 +321,20 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
         f"divergence {cfg.terms.divergence_weight:g}, CVaR fraction {cfg.terms.cvar_fraction:g}; "
         f"training rollouts {'with' if cfg.train_saturation else 'without'} rotor saturation",
         f"- limits: {limits}",
-        f"- rollouts: {cfg.horizon:g} s at dt = {cfg.dt:g} s ({cfg.n_steps} steps), {cfg.gradient}-mode gradients"
+        f"- rollouts: {cfg.horizon:g} s at dt = {cfg.dt:g} s ({cfg.n_steps} steps), "
+        + ("forward only" if search else f"{cfg.gradient}-mode gradients")
         + (f"; the search's training rollouts at dt = {cfg.optimizer.search_dt:g} s (selection and held-out at {cfg.dt:g} s)"
            if cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt else ""),
         f"- seeds: {len(cfg.train_seeds)} training (minibatch {cfg.batch}), {len(cfg.validation_seeds)} validation, "
         f"{len(cfg.test_seeds)} held-out test",
-        f"- optimiser: {cfg.optimizer.name}, learning rate {cfg.optimizer.learning_rate:g} ({cfg.optimizer.schedule}), "
-        f"clip {cfg.optimizer.clip_norm:g}; {result.steps} of {cfg.optimizer.steps} steps in {result.elapsed:.0f} s"
-        + ("; stopped early" if result.stopped_early else ""),
-        f"- best validation loss {result.best_val:.4g} at step {result.best_step} (initial {result.initial_val:.4g}); "
-        f"skipped steps (non-finite gradient): {result.skipped or 'none'}",
+        *([f"- search: {cfg.optimizer.method}, {result.steps} of {cfg.optimizer.steps} rounds of {cfg.optimizer.population} "
+           f"candidates" + (f" (initial step {cfg.optimizer.sigma:g} of the u box)" if cfg.optimizer.method == "cmaes" else "")
+           + f" in {result.elapsed:.0f} s; chosen validation loss {result.best_val:.4g}"] if search else [
+            f"- optimiser: {cfg.optimizer.name}, learning rate {cfg.optimizer.learning_rate:g} ({cfg.optimizer.schedule}), "
+            f"clip {cfg.optimizer.clip_norm:g}; {result.steps} of {cfg.optimizer.steps} steps in {result.elapsed:.0f} s"
+            + ("; stopped early" if result.stopped_early else ""),
+            f"- best validation loss {result.best_val:.4g} at step {result.best_step} (initial {result.initial_val:.4g}); "
+            f"skipped steps (non-finite gradient): {result.skipped or 'none'}"]),
         *([] if selection is None else [
             f"- method {selection['method']}: {selection['rollouts_total']} rollouts "
             f"({', '.join(f'{k} {v}' for k, v in selection['rollouts'].items())}) in {selection['seconds']:.0f} s; "
