@@ -47,7 +47,8 @@ class SimulationOptions:
     """Settings of a rollout (hashable). A change recompiles, except of the numbers that the
     program only computes with, ``divergence_position_error`` and ``controller.tilt_limit``: the
     options are a pytree with those as leaves (``tree.register_options``), and the jitted entry
-    points (``quadjax.simulate``, the engine, the tuning problem) take them as a traced argument.
+    points (``quadjax.simulate``, the engine, the tuning report) take them as a traced argument
+    (the tuning ``Problem`` closes over its options: there they are constants of its programs).
 
     n_steps: number of integration steps (horizon = n_steps * dt).
     save_every: store the state every this many steps for plots; 0 stores nothing.

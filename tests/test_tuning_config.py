@@ -75,8 +75,8 @@ CASES = {
     "segment in forward mode": (lambda t: t["gradient"].update({"segment": 100}), "gradient.segment"),
     "search_dt below dt": (lambda t: t["optimizer"].update({"search_dt": 0.0005}), "optimizer.search_dt (0.0005 s) must be >= integration.dt"),
     "search_dt negative": (lambda t: t["optimizer"].update({"search_dt": -0.002}), "optimizer.search_dt"),
-    "search_dt not dividing the horizon": (lambda t: t["optimizer"].update({"search_dt": 0.007}), "must divide integration.horizon"),
-    "search_dt against the noise hold": (lambda t: t["optimizer"].update({"search_dt": 0.003}), "optimizer.search_dt (0.003 s): scenarios/hover_d6.disturbance.noise_hold"),
+    "search_dt not dividing the horizon": (lambda t: t["optimizer"].update({"search_dt": 0.007}), "optimizer.search_dt (0.007 s), the search's integration.dt: integration.horizon (30.0 s) must be a whole number of steps"),
+    "search_dt against the noise hold": (lambda t: t["optimizer"].update({"search_dt": 0.003}), "optimizer.search_dt (0.003 s), the search's integration.dt: scenarios/hover_d6.disturbance.noise_hold"),
     "search_dt on a population job": (lambda t: t.update({"optimizer": {"method": "population", "search_dt": 0.002}}),
                                       "optimizer.search_dt applies to method"),
 }

@@ -38,7 +38,7 @@ from pathlib import Path
 
 from quadjax.config import (
     FLOAT_MAX, MAX_SEED, ConfigError, apply_limits, check_keys, check_scenario_holds, check_size, check_top, is_finite, load_toml,
-    parse_controller, parse_integration, parse_limits, parse_memory, parse_metrics, parse_options, parse_output,
+    n_steps_for, parse_controller, parse_integration, parse_limits, parse_memory, parse_metrics, parse_options, parse_output,
     parse_scenarios, read_bool, read_choice, read_int, read_names, read_number, read_seed_set, scenario_names, show,
 )
 from quadjax.control import Gains
@@ -115,6 +115,18 @@ class TuningConfig:
     n_rollouts: int = 0  # training and validation rollouts at most (early stopping can end sooner)
     divergence_position_error: float = DIVERGENCE_POSITION_ERROR  # m, limits.divergence_position_error (the fly-away bound)
     random_inputs: object = None  # quadjax.montecarlo.spec.RandomInputs of a robust job (tuning.uncertainty), else None
+
+    @property
+    def search_dt(self) -> float | None:
+        """s: the step of a Sobol or CMA-ES search's rounds when coarser than dt
+        (``optimizer.search_dt``), else None (the rounds run at dt)."""
+        h = self.optimizer.search_dt
+        return h if h and h != self.dt else None
+
+    @property
+    def search_steps(self) -> int:
+        """Steps of a search round's rollouts (``n_steps`` without a coarser search step)."""
+        return self.n_steps if self.search_dt is None else round(self.horizon / self.search_dt)
 
     @property
     def effect_options(self):
@@ -369,13 +381,11 @@ def _check_search_dt(search_dt: float, dt: float, horizon: float, specs, random_
     report stay at integration.dt), a whole number of steps per horizon and per noise hold."""
     if search_dt < dt:
         raise ConfigError(f"optimizer.search_dt ({search_dt} s) must be >= integration.dt ({dt} s): it coarsens the search's rollouts")
-    steps = round(horizon / search_dt)
-    if steps < 1 or abs(steps * search_dt - horizon) > 1e-9 * max(horizon, 1.0):
-        raise ConfigError(f"optimizer.search_dt ({search_dt} s) must divide integration.horizon ({horizon} s) into whole steps")
     try:
+        n_steps_for(horizon, search_dt)
         check_scenario_holds(specs, search_dt)
     except ConfigError as exc:
-        raise ConfigError(f"optimizer.search_dt ({search_dt} s): {exc}") from None
+        raise ConfigError(f"optimizer.search_dt ({search_dt} s), the search's integration.dt: {exc}") from None
     if random_inputs is not None:
         raise ConfigError("optimizer.search_dt is not available for a robust job (its drawn delays are whole steps of integration.dt); "
                           "remove it or the uncertainty blocks")

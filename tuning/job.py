@@ -88,9 +88,9 @@ class Problem:
         # The gradient-free searches score their rounds at optimizer.search_dt (a coarser, cheaper
         # step; selection, validation and the report stay at dt): ``search_many``.
         self._search_many = None
-        if cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt:
-            self.search_dt = jnp.asarray(cfg.optimizer.search_dt, dtype=float)
-            self.search_options = dataclasses.replace(self.eval_options, n_steps=round(cfg.horizon / cfg.optimizer.search_dt))
+        if cfg.search_dt is not None:
+            self.search_dt = jnp.asarray(cfg.search_dt, dtype=float)
+            self.search_options = dataclasses.replace(self.eval_options, n_steps=cfg.search_steps)
             self._search_many = self._with_draws(jax.jit(jax.vmap(self._search, in_axes=(0, 0, None))))
 
     def _with_draws(self, jitted):
@@ -429,9 +429,8 @@ def run_config(path, out_dir=None, *, resume: bool = False, report: bool | None 
         sys.stdout.flush()  # progress of a long job shows up at once in a log file too
 
     method = cfg.optimizer.method
-    coarse = cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt
     flushed(f"tune: method {method}, at most {cfg.n_rollouts:,} training and validation rollouts of {cfg.n_steps:,} steps "
-            + (f"(the search's: {round(cfg.horizon / cfg.optimizer.search_dt):,} steps of {cfg.optimizer.search_dt:g} s) " if coarse else "")
+            + (f"(the search's: {cfg.search_steps:,} steps of {cfg.search_dt:g} s) " if cfg.search_dt else "")
             + f"({len(cfg.scenario_names)} scenarios, batch {cfg.batch}, {cfg.optimizer.steps} steps"
             + (f", population {cfg.optimizer.population})" if method != "gradient" else ")"))
     return run(cfg, out_dir, resume=resume, report=report, log=flushed)

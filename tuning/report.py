@@ -40,6 +40,7 @@ from quadjax.params import PAPER_VEHICLE
 from quadjax.tree import stack
 
 from tuning.config import TuningConfig
+from tuning.optimizer_config import SEARCH_METHODS
 from tuning.loss import LossWindows, flat_rollouts, loss_options
 
 PAPER_MODEL = ControllerOptions()  # the paper's model: no rotor limits, no tilt limit beyond asin's range
@@ -309,7 +310,7 @@ def write_report(cfg: TuningConfig, out, result, *, log: Callable = print, rando
 
 def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=None, selection=None) -> str:
     opts = cfg.controller_options
-    search = cfg.optimizer.method in ("sobol", "cmaes")  # gradient-free: no optimiser, learning rate or gradients
+    search = cfg.optimizer.method in SEARCH_METHODS  # gradient-free: no optimiser, learning rate or gradients
     lines = [f"# Tuning report: {cfg.name}", "", cfg.description, ""]
     limits = (f"rotor speeds in [{cfg.rotor_limits[0]:g}, {cfg.rotor_limits[1]:g}] rad/s" if cfg.rotor_limits
               else "no rotor limits") + f", commanded tilt within {math.degrees(opts.tilt_limit):g} deg"
@@ -323,8 +324,8 @@ def markdown(cfg, result, rows, headline, figures, eval_seconds, random_search=N
         f"- limits: {limits}",
         f"- rollouts: {cfg.horizon:g} s at dt = {cfg.dt:g} s ({cfg.n_steps} steps), "
         + ("forward only" if search else f"{cfg.gradient}-mode gradients")
-        + (f"; the search's training rollouts at dt = {cfg.optimizer.search_dt:g} s (selection and held-out at {cfg.dt:g} s)"
-           if cfg.optimizer.search_dt and cfg.optimizer.search_dt != cfg.dt else ""),
+        + (f"; the search's training rollouts at dt = {cfg.search_dt:g} s (selection and held-out at {cfg.dt:g} s)"
+           if cfg.search_dt else ""),
         f"- seeds: {len(cfg.train_seeds)} training (minibatch {cfg.batch}), {len(cfg.validation_seeds)} validation, "
         f"{len(cfg.test_seeds)} held-out test",
         *([f"- search: {cfg.optimizer.method}, {result.steps} of {cfg.optimizer.steps} rounds of {cfg.optimizer.population} "
