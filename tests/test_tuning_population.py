@@ -189,6 +189,26 @@ def test_search_dt_scores_the_rounds_at_the_coarser_step():
     assert not np.array_equal(np.asarray(searched[0]), np.asarray(fine[0]))
 
 
+def test_candidates_scored_together_equal_each_scored_alone():
+    """``evaluate_many`` of K candidates, each on its own seeds, equals each candidate evaluated
+    alone: the K x S rollouts run as one flat batch (``tuning.loss.many_rollouts``), the same
+    closed loop per rollout whatever the batch around it (a ``vmap`` of the rollouts over the
+    candidates, as before, gave these numbers to float32 rounding, 1.3-1.6 x slower). Float32
+    sums over 300 steps may round one ulp apart between batches of 2 and 8 (measured: the
+    effort term, 1.2e-7 relative), so the leaves are compared to 1e-6."""
+    cfg = parse_tuning(tiny_table(optimizer=_search("sobol", steps=1)), "tiny")
+    problem = _shared_problem(cfg)  # the baselines test's program (4 candidates x 2 seeds)
+    lo, hi = np.asarray(cfg.spec.lower()), np.asarray(cfg.spec.upper())
+    u = jnp.asarray(lo + (hi - lo) * np.random.default_rng(3).random((4, cfg.spec.size)), jnp.float32)
+    train = np.asarray(cfg.train_seeds, np.uint32)
+    seeds = jnp.asarray(train[[[0, 1], [2, 3], [1, 2], [3, 0]]])
+    losses, per = problem.evaluate_many(u, seeds)
+    for k in range(4):
+        loss, alone = problem.evaluate(u[k], seeds[k])
+        np.testing.assert_allclose(float(loss), float(losses[k]), rtol=1e-6)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(a, b[k], rtol=1e-6, atol=0), alone, per)
+
+
 def _search(method: str, steps: int) -> dict:
     """A search job of 4 candidates per round on the tiny job's 2 training seeds, ending with 4
     candidates (2 x survivors) on its 2 validation seeds: the rounds and the selection evaluate

@@ -42,7 +42,7 @@ from quadjax.params import PAPER_VEHICLE
 from quadjax.tree import stack
 
 from tuning.config import OptimizerConfig, TuningConfig
-from tuning.loss import LossWindows, batch_loss, loss_options
+from tuning.loss import LossWindows, batch_loss, loss_options, many_losses
 
 CHECKPOINT = "checkpoint.npz"
 CHECKPOINT_VERSION = 1
@@ -84,14 +84,14 @@ class Problem:
             self.draws = draw(cfg.random_inputs, cfg.scenario_names, (*cfg.train_seeds, *cfg.validation_seeds, *cfg.test_seeds))
         self.value_and_grad = self._with_draws(jax.jit(self._value_and_grad))
         self.evaluate = self._with_draws(jax.jit(self._evaluate))
-        self.evaluate_many = self._with_draws(jax.jit(jax.vmap(self._evaluate, in_axes=(0, 0, None))))  # candidates (K, P), seeds (K, S)
+        self.evaluate_many = self._with_draws(jax.jit(self._evaluate_many))  # candidates (K, P), seeds (K, S)
         # The gradient-free searches score their rounds at optimizer.search_dt (a coarser, cheaper
         # step; selection, validation and the report stay at dt): ``search_many``.
         self._search_many = None
         if cfg.search_dt is not None:
             self.search_dt = jnp.asarray(cfg.search_dt, dtype=float)
             self.search_options = dataclasses.replace(self.eval_options, n_steps=cfg.search_steps)
-            self._search_many = self._with_draws(jax.jit(jax.vmap(self._search, in_axes=(0, 0, None))))
+            self._search_many = self._with_draws(jax.jit(self._search_many_at_search_dt))
 
     def _with_draws(self, jitted):
         """``f(u, seeds)`` of a function jitted as ``f(u, seeds, draws)``; a robust job's seeds are checked first."""
@@ -130,8 +130,16 @@ class Problem:
     def _evaluate(self, u, seeds, draws):
         return self._loss(u, seeds, self.eval_options, self.vehicle, draws)
 
-    def _search(self, u, seeds, draws):
-        return self._loss(u, seeds, self.search_options, self.vehicle, draws, self.search_dt)
+    def _losses(self, U, seeds, options, draws, dt):
+        """Losses (K,) and per-rollout dict (K, C, S) of the candidates U (K, P) on their seeds (K, S): one flat batch."""
+        gains = jax.vmap(self.gains)(U)
+        return many_losses(gains, self.scenarios, self.windows, self.weights, seeds, self.vehicle, self.model, dt, options, draws)
+
+    def _evaluate_many(self, U, seeds, draws):
+        return self._losses(U, seeds, self.eval_options, draws, self.dt)
+
+    def _search_many_at_search_dt(self, U, seeds, draws):
+        return self._losses(U, seeds, self.search_options, draws, self.search_dt)
 
 
 # --- optax -----------------------------------------------------------------------------------------

@@ -226,28 +226,54 @@ def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     return {**per, "trajectory": trajectory} if trajectory is not None else per
 
 
-def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
-                   draws=None) -> dict:
-    """One gain set on every scenario (leading axis C, with windows of the same axis) and every seed (S,): dict of (C, S).
-    ``draws``: a robust job's ``tuning.uncertainty.Draws`` (seed s flies its drawn vehicle and inputs), or None."""
+def many_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
+                  draws=None) -> dict:
+    """K gain sets (leading axis K), each on every scenario (leading axis C, with windows of the same
+    axis) and on its own seeds (K, S): dict of (K, C, S).
+
+    The K C S rollouts run as one flat batch of ``flat_rollouts`` (``simulate.run``'s batching,
+    chunking and devices), not as a ``vmap`` of it over the candidates: that gave every array of
+    the time loop a (K, C S) shape whose short minor axis XLA:CPU vectorises poorly, and ``run``,
+    seeing C S rollouts, padded each candidate's to two per device (a CMA-ES round of 32 x 2
+    rollouts ran 1.3-1.6 x slower; benchmarks/README.md, session 13).
+    ``draws``: a robust job's ``tuning.uncertainty.Draws`` (seed s flies its drawn vehicle and inputs), or None.
+    """
     seeds = jnp.asarray(seeds)
+    K, S = seeds.shape
     C = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
-    S = seeds.shape[0]
-    per_scenario = lambda tree: jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=0), tree)
-    flat_seeds = jnp.tile(seeds, C)
+    grid = lambda x: jnp.reshape(jnp.broadcast_to(x, (K, C, S)), (K * C * S,))
+    scenario = grid(jnp.arange(C)[None, :, None])
+    flat_seeds = grid(seeds[:, None, :])
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: x[scenario], tree)
     perturbation = None
     if draws is not None:
-        from tuning.uncertainty import pick
+        from tuning.uncertainty import pick as pick_draws
 
-        perturbation = pick(draws, jnp.repeat(jnp.arange(C), S), flat_seeds)
-    flat = flat_rollouts(broadcast(gains, C * S), per_scenario(scenarios), per_scenario(windows), flat_seeds,
-                         vehicle, model, dt, options, perturbation)
-    return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (C, S) + x.shape[1:]), flat)
+        perturbation = pick_draws(draws, scenario, flat_seeds)
+    per_rollout = jax.tree_util.tree_map(lambda x: jnp.repeat(x, C * S, axis=0), gains)
+    flat = flat_rollouts(per_rollout, pick(scenarios), pick(windows), flat_seeds, vehicle, model, dt, options, perturbation)
+    return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (K, C, S) + x.shape[1:]), flat)
+
+
+def many_losses(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt,
+                options: SimulationOptions, draws=None):
+    """The tuning loss of K gain sets (leading axis K) on their seeds (K, S): losses (K,), per-rollout dict of (K, C, S)."""
+    per = many_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options, draws)
+    per_scenario = aggregate(per["objective"], options.metrics.cvar_fraction)
+    return jnp.sum(jnp.asarray(scenario_weights) * per_scenario, axis=-1), per
+
+
+def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
+                   draws=None) -> dict:
+    """One gain set on every scenario (leading axis C) and every seed (S,): dict of (C, S). ``many_rollouts`` with K = 1."""
+    per = many_rollouts(broadcast(gains, 1), scenarios, windows, jnp.asarray(seeds)[None], vehicle, model, dt, options, draws)
+    return jax.tree_util.tree_map(lambda x: x[0], per)
 
 
 def batch_loss(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt, options: SimulationOptions,
                draws=None):
-    """The tuning loss: sum over scenarios of weight x (mean or CVaR over seeds of J_r); returns (loss, per-rollout dict)."""
+    """The tuning loss of one gain set: sum over scenarios of weight x (mean or CVaR over the seeds (S,) of J_r);
+    returns (loss, per-rollout dict of (C, S))."""
     per = batch_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options, draws)
     per_scenario = aggregate(per["objective"], options.metrics.cvar_fraction)
     return jnp.sum(jnp.asarray(scenario_weights) * per_scenario), per
