@@ -1,7 +1,8 @@
 """The four controllers tuned by the same job (issue 10, item 5): docs/tuning.md's comparison table.
 
 Every controller gets the default tuning job (configs/tuning/iaibsmc_hover_d6.toml: the same
-limits, loss, seeds and bounds) with CMA-ES at the same budget (``--generations`` x 64
+limits, loss and seeds, and the bounds it had when the table was made: ``BOUNDS``, where
+lambda_{i+1} stops at 100; the default job's bound is 300 since session 13) with CMA-ES at the same budget (``--generations`` x 64
 candidates), from its own Table II column, tuning the gains its law uses (a gain that is zero in
 Table II stays zero: the controller keeps its structure):
 
