@@ -111,9 +111,8 @@ class Problem:
     def gains(self, u) -> Gains:
         return self.spec.to_gains(u, self.base)
 
-    def _loss(self, u, seeds, options, vehicle, draws, dt=None):
-        dt = self.dt if dt is None else dt
-        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, dt, options,
+    def _loss(self, u, seeds, options, vehicle, draws):
+        return batch_loss(self.gains(u), self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, self.dt, options,
                           draws)
 
     def _value_and_grad(self, u, seeds, draws):

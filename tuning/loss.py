@@ -226,12 +226,27 @@ def flat_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     return {**per, "trajectory": trajectory} if trajectory is not None else per
 
 
+def indexed_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario, seeds, vehicle, model, dt,
+                     options: SimulationOptions, draws=None) -> dict:
+    """N rollouts as one flat batch of ``flat_rollouts``: rollout i flies gains i (leading axis N) on
+    scenario ``scenario[i]`` of ``scenarios`` (leading axis C, with windows of the same axis) with seed
+    ``seeds[i]``; for a robust job (``draws``: ``tuning.uncertainty.Draws``) also the vehicle and
+    inputs drawn for that scenario and seed."""
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: x[scenario], tree)
+    perturbation = None
+    if draws is not None:
+        from tuning.uncertainty import pick as pick_draws
+
+        perturbation = pick_draws(draws, scenario, seeds)
+    return flat_rollouts(gains, pick(scenarios), pick(windows), seeds, vehicle, model, dt, options, perturbation)
+
+
 def many_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds, vehicle, model, dt, options: SimulationOptions,
                   draws=None) -> dict:
     """K gain sets (leading axis K), each on every scenario (leading axis C, with windows of the same
     axis) and on its own seeds (K, S): dict of (K, C, S).
 
-    The K C S rollouts run as one flat batch of ``flat_rollouts`` (``simulate.run``'s batching,
+    The K C S rollouts run as one flat batch (``indexed_rollouts``: ``simulate.run``'s batching,
     chunking and devices), not as a ``vmap`` of it over the candidates: that gave every array of
     the time loop a (K, C S) shape whose short minor axis XLA:CPU vectorises poorly, and ``run``,
     seeing C S rollouts, padded each candidate's to two per device (a CMA-ES round of 32 x 2
@@ -242,22 +257,16 @@ def many_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seeds
     K, S = seeds.shape
     C = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
     grid = lambda x: jnp.reshape(jnp.broadcast_to(x, (K, C, S)), (K * C * S,))
-    scenario = grid(jnp.arange(C)[None, :, None])
-    flat_seeds = grid(seeds[:, None, :])
-    pick = lambda tree: jax.tree_util.tree_map(lambda x: x[scenario], tree)
-    perturbation = None
-    if draws is not None:
-        from tuning.uncertainty import pick as pick_draws
-
-        perturbation = pick_draws(draws, scenario, flat_seeds)
     per_rollout = jax.tree_util.tree_map(lambda x: jnp.repeat(x, C * S, axis=0), gains)
-    flat = flat_rollouts(per_rollout, pick(scenarios), pick(windows), flat_seeds, vehicle, model, dt, options, perturbation)
+    flat = indexed_rollouts(per_rollout, scenarios, windows, grid(jnp.arange(C)[None, :, None]), grid(seeds[:, None, :]),
+                            vehicle, model, dt, options, draws)
     return jax.tree_util.tree_map(lambda x: jnp.reshape(x, (K, C, S) + x.shape[1:]), flat)
 
 
 def many_losses(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt,
                 options: SimulationOptions, draws=None):
-    """The tuning loss of K gain sets (leading axis K) on their seeds (K, S): losses (K,), per-rollout dict of (K, C, S)."""
+    """The tuning loss of K gain sets (leading axis K) on their seeds (K, S): the sum over scenarios of
+    weight x (mean or CVaR over the seeds of J_r). Returns losses (K,), per-rollout dict of (K, C, S)."""
     per = many_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options, draws)
     per_scenario = aggregate(per["objective"], options.metrics.cvar_fraction)
     return jnp.sum(jnp.asarray(scenario_weights) * per_scenario, axis=-1), per
@@ -272,11 +281,10 @@ def batch_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, seed
 
 def batch_loss(gains: Gains, scenarios: Scenario, windows: LossWindows, scenario_weights, seeds, vehicle, model, dt, options: SimulationOptions,
                draws=None):
-    """The tuning loss of one gain set: sum over scenarios of weight x (mean or CVaR over the seeds (S,) of J_r);
-    returns (loss, per-rollout dict of (C, S))."""
-    per = batch_rollouts(gains, scenarios, windows, seeds, vehicle, model, dt, options, draws)
-    per_scenario = aggregate(per["objective"], options.metrics.cvar_fraction)
-    return jnp.sum(jnp.asarray(scenario_weights) * per_scenario), per
+    """The tuning loss of one gain set on the seeds (S,): (loss, per-rollout dict of (C, S)). ``many_losses`` with K = 1."""
+    loss, per = many_losses(broadcast(gains, 1), scenarios, windows, scenario_weights, jnp.asarray(seeds)[None], vehicle, model, dt,
+                            options, draws)
+    return loss[0], jax.tree_util.tree_map(lambda x: x[0], per)
 
 
 def loss_options(n_steps: int, controller, terms: LossTerms, *, rotor_chain: bool, gradient: str = "forward",

@@ -49,7 +49,7 @@ from quadjax.io import atomic_write_text
 
 from tuning.config import TuningConfig
 from tuning.job import CHECKPOINT, Problem, Result, guarded, make_optimizer, make_schedule, write_npz
-from tuning.loss import flat_rollouts
+from tuning.loss import indexed_rollouts
 from tuning.selection import score_candidates, screen_seeds, select, wilson_upper  # noqa: F401  (re-exported)
 
 POPULATION_CHECKPOINT_VERSION = 1
@@ -169,13 +169,7 @@ class PopulationProblem:
     def _losses(self, U, slots: Slots, options, vehicle, draws):
         p, cfg = self.problem, self.cfg
         gains = jax.vmap(lambda u: cfg.spec.to_gains(u, p.base))(U[slots.member])
-        pick = lambda tree: jax.tree_util.tree_map(lambda x: x[slots.scenario], tree)
-        perturbation = None
-        if draws is not None:
-            from tuning.uncertainty import pick as pick_draws
-
-            perturbation = pick_draws(draws, slots.scenario, slots.seeds)
-        per = flat_rollouts(gains, pick(p.scenarios), pick(p.windows), slots.seeds, vehicle, p.model, p.dt, options, perturbation)
+        per = indexed_rollouts(gains, p.scenarios, p.windows, slots.scenario, slots.seeds, vehicle, p.model, p.dt, options, draws)
         losses = member_losses(per["objective"], slots.member, slots.scenario, slots.mask, self.K, p.weights,
                                cfg.terms.cvar_fraction)
         diverged = jax.ops.segment_sum((per["diverged"] & slots.mask).astype(jnp.int32), slots.member, self.K)
