@@ -39,6 +39,7 @@ import jax.numpy as jnp
 
 from quadjax import wind
 from quadjax.dynamics import PlantState, inputs_from_rotor_speeds_squared, rotor_speeds_squared
+from quadjax.noise import normal_at
 
 _STREAM = 0x0E44EC75  # separates the effects' noise streams from the disturbance noise of the same key
 
@@ -143,10 +144,10 @@ def sensor_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
     scheme (``jax_threefry_partitionable``) spends one threefry hash per 32-bit word; its
     original scheme, used here, gets two words from each hash (6 hashes for the 12 normals
     instead of 12), which halves the draw's cost (benchmarks/README.md). Same distribution, same
-    key; only which bits make up which sample differ from the default scheme.
+    key; only which bits make up which sample differ from the default scheme. Drawn through
+    ``noise.normal_at``, whose batches vectorise over the rollouts (same bits).
     """
-    with jax.threefry_partitionable(False):
-        return jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, 1), step // hold), (12,), dtype=jnp.result_type(dt))
+    return normal_at(jax.random.fold_in(key, 1), step // hold, (12,), jnp.result_type(dt))
 
 
 def effects_key(key: jax.Array) -> jax.Array:
