@@ -9,7 +9,7 @@ the models of this module:
     wind      v_air = v_mean + R(heading) sigma * H(s) w      Dryden filters, ``quadjax.wind``
               a_wind = c_drag (v_air - v) / m                 a force F = c_drag (v_air - v) on x, y, z
     sensors   the controller sees x(t) + [x_(k-d) + n_k - x_k] over step k: the true state delayed
-              by d steps (a ring buffer in the scan carry) plus noise n_k, the offset held over the
+              by d steps (a delay line in the scan carry) plus noise n_k, the offset held over the
               step; with d = 0 and n = 0 the offset is exactly zero, so it sees the true state bit
               for bit, and at every step start it sees exactly the delayed, noisy sample
     rotors    U_cmd -> Omega^2 = eq. (2) inverted with the controller's model (the mixer)
@@ -53,8 +53,8 @@ class EffectOptions:
         efficiency, true k_t, k_d.
     motor_lag: first-order motor lag (adds four rotor-speed states; implies ``rotors``).
     sensors: sensor noise and measurement delay on what the controller sees.
-    max_delay: the largest measurement delay any rollout may use, steps (the ring buffer holds
-        max_delay + 1 states); the delay itself is traced per rollout.
+    max_delay: the largest measurement delay any rollout may use, steps (the delay line holds
+        max_delay states); the delay itself is traced per rollout.
     wind_hold: steps over which one white-noise sample drives the Dryden filters (variance
         1 / (wind_hold dt)); their time constants are seconds, so 10 ms is fine and a tenth the cost.
     sensor_hold: steps over which one sensor-noise sample is held (1: a new sample every step).
@@ -160,24 +160,33 @@ def _plant_vector(plant: PlantState) -> jnp.ndarray:
 
 
 def init_buffer(options: EffectOptions, plant: PlantState):
-    """The measurement ring buffer, (max_delay + 1, 12), every slot the initial state (so a
-    delayed measurement holds the initial state until d steps have passed); None without sensors."""
-    if not options.sensors:
+    """The sensors' delay line: the last ``max_delay`` true states x_(k-1), ..., x_(k-K), one
+    after the other in a (K * 12,) vector, every slot the initial state at k = 0 (so a delayed
+    measurement holds the initial state until d steps have passed); None without a delay.
+
+    Flat, so that the simulator holds each of its floats as one array over the batch
+    (``simulate._split``), and shifted rather than written at a dynamic index: a step's write and
+    read are copies and selects of whole (N,) arrays. A (K + 1, 12) ring buffer written at
+    ``step % (K + 1)`` made the default study's effects step 4 % slower (benchmarks/README.md,
+    session 16)."""
+    if not (options.sensors and options.max_delay):
         return None
-    return jnp.broadcast_to(_plant_vector(plant), (options.max_delay + 1, 12))
+    return jnp.tile(_plant_vector(plant), options.max_delay)
 
 
-def measure(buffer: jnp.ndarray, true_state: jnp.ndarray, step, delay):
-    """Write the true state of step k into the ring buffer and read the state of step k - d.
+def measure(buffer, true_state: jnp.ndarray, delay):
+    """(the delay line after step k, x_(k-d)): x_k enters the line, x_(k-K) leaves it.
 
-    buffer: (K + 1, 12); true_state: (12,); step: k (shared by a batch); delay: d in [0, K].
-    Returns (new buffer, x_(k-d)), exact (a select, no arithmetic); x_0 while k < d.
+    buffer: ``init_buffer``'s line before step k, or None (no delay); true_state: x_k (12,);
+    delay: d in [0, K]. Exact (selects, no arithmetic); x_0 while k < d.
     """
-    size = buffer.shape[0]
-    buffer = jax.lax.dynamic_update_index_in_dim(buffer, true_state, step % size, 0)
-    read = (step - delay) % size
-    picked = jnp.where((jnp.arange(size) == read)[:, None], buffer, 0.0)
-    return buffer, jnp.sum(picked, axis=0)
+    if buffer is None:
+        return None, true_state
+    past = buffer.reshape(-1, 12)
+    delayed = true_state
+    for lag in range(1, past.shape[0] + 1):
+        delayed = jnp.where(delay == lag, past[lag - 1], delayed)
+    return jnp.concatenate([true_state, buffer[:-12]]), delayed
 
 
 def prepare_step(effects: Effects, options: EffectOptions, noise, plant: PlantState, buffer, step, dt):
@@ -190,7 +199,7 @@ def prepare_step(effects: Effects, options: EffectOptions, noise, plant: PlantSt
     offset = None
     if options.sensors:
         true_state = _plant_vector(plant)
-        buffer, delayed = measure(buffer, true_state, step, effects.delay)
+        buffer, delayed = measure(buffer, true_state, effects.delay)
         offset = (delayed + effects.sensor_std * sensor_sample) - true_state
     efficiency = None
     if options.rotor_chain:

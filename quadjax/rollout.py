@@ -154,7 +154,7 @@ class Carry(NamedTuple):
 
     ``noise`` is the sample-and-hold w(t) of the current step (redrawn only when it can change);
     ``effects_noise`` the effects' held (wind (3,), sensor (12,)) noise; ``measurements`` the
-    sensors' ring buffer (max_delay + 1, 12) of true states.
+    sensors' delay line of past true states (``effects.init_buffer``; None without a delay).
     """
 
     state: ClosedLoopState
@@ -193,7 +193,7 @@ def init(p: Params, dt, options: SimulationOptions) -> Carry:
     )
     metrics = accumulator(options).init(sample0, p.windows, dt)
     held = (jnp.zeros(3, dtype) if e.wind else None, jnp.zeros(12, dtype) if e.sensors else None)
-    buffer = fx.init_buffer(e, state0.plant) if e.active else None
+    buffer = fx.init_buffer(e, state0.plant)
     return Carry(state0, metrics, jnp.zeros((), bool), jnp.zeros((), dtype), jnp.zeros(6, dtype), held, buffer)
 
 
@@ -209,7 +209,7 @@ def draw_effects_noise(p: Params, step, dt, options: SimulationOptions) -> tuple
 
 def step_inputs(carry: Carry, step, p: Params, dt, options: SimulationOptions):
     """(D (6,) held over step k, what the effects hold over it or None, the carry with the
-    sensors' ring buffer of this step)."""
+    sensors' delay line of this step)."""
     disturbance = disturbance_with_noise(p.scenario.disturbance, step * dt, carry.noise)
     if not options.effects.active:
         return disturbance, None, carry

@@ -1,7 +1,7 @@
 """The effects beyond the paper's model (``quadjax.effects``) inside the closed loop.
 
 A batch of short hover_d6 rollouts whose per-rollout ``Effects`` differ runs in two compiled
-programs, one with the upstream effects (wind, sensors with a 6-step ring buffer) and one with
+programs, one with the upstream effects (wind, sensors with a 6-step delay line) and one with
 every effect (adding the rotor chain and motor lag), and in the nominal program. Checks:
 
 - neutral effects (no wind, drag 0, zero noise, delay 0) give the nominal rollout bit for bit,
@@ -11,7 +11,7 @@ every effect (adding the rotor chain and motor lag), and in the nominal program.
   rollout to float32 rounding: XLA fuses the controller differently once its output feeds the
   chain, and its multiply-add contractions then round a few last bits differently (about 1e-6
   relative); a 30 % loss changes the rollout by far more;
-- the ring buffer shifts the measured signal by exactly k steps (k = 0 .. max_delay), and the
+- the delay line shifts the measured signal by exactly k steps (k = 0 .. max_delay), and the
   controller sees the true state at delay 0 and zero noise;
 - the rotor chain applies the true vehicle's k_t; saturation and the motor lag act as specified;
 - wind through drag is c (v_air - v) / m.
@@ -104,17 +104,19 @@ def test_each_effect_changes_the_rollout(runs, case):
 
 
 @pytest.mark.parametrize("delay", [0, 1, 4, 6])
-def test_ring_buffer_delays_by_exactly_k_steps(delay):
+def test_delay_line_delays_by_exactly_k_steps(delay):
     signal = jax.random.normal(jax.random.key(1), (40, 12))
-    buffer = jnp.broadcast_to(signal[0], (7, 12))
+    options = fx.EffectOptions(sensors=True, max_delay=6)
+    line = fx.init_buffer(options, PlantState(signal[0, :6], signal[0, 6:]))
 
-    def step(buf, k):
-        buf, measured = fx.measure(buf, signal[k], k, jnp.asarray(delay, jnp.int32))
-        return buf, measured
+    def step(line, k):
+        line, measured = fx.measure(line, signal[k], jnp.asarray(delay, jnp.int32))
+        return line, measured
 
-    _, measured = jax.lax.scan(step, buffer, jnp.arange(40))
+    _, measured = jax.lax.scan(step, line, jnp.arange(40))
     expected = jnp.concatenate([jnp.broadcast_to(signal[0], (delay, 12)), signal[: 40 - delay]])
     np.testing.assert_array_equal(np.asarray(measured), np.asarray(expected))  # bit for bit
+    assert fx.init_buffer(fx.EffectOptions(sensors=True), PlantState(signal[0, :6], signal[0, 6:])) is None  # no delay, no line
 
 
 @pytest.mark.parametrize("hold", [1, 10])
