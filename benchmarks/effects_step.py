@@ -1,0 +1,89 @@
+"""What the plant-side effects cost per step, against the nominal step, measured side by side.
+
+All variants are compiled in one process first; then their runs alternate (the order reversed
+every other round), and the report gives each one's fastest run and the median of its paired
+ratios to the nominal program. On a shared, drifting machine two processes running the same
+program differ by 5-13 %; runs a second apart in one process do not (benchmarks/README.md,
+session 16).
+
+Workload: hover_d6 with IAIBSMC's hover gains, ``simulate_rollouts`` at dt = 1 ms on one device,
+N rollouts of ``--steps`` steps. Effects (the default study's kinds, fixed values):
+    sensors   noise of std 0.01 on all 12 channels, drawn every step, no delay
+    delay     the same with a 2-step delay
+    all       light wind (Dryden, drag 0.3 N s/m), the rotor chain, sensors with the 2-step delay
+
+    .venv/bin/python benchmarks/effects_step.py --n 1024 --steps 2000 --pairs 15
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import quadjax as q  # noqa: E402
+from quadjax import effects as fx  # noqa: E402
+from quadjax import simulate  # noqa: E402
+from quadjax.config import load_preset, load_scenario  # noqa: E402
+
+VARIANTS = {
+    "nominal": fx.EffectOptions(),
+    "sensors": fx.EffectOptions(sensors=True),
+    "delay": fx.EffectOptions(sensors=True, max_delay=2),
+    "all": fx.EffectOptions(wind=True, rotors=True, sensors=True, max_delay=2),
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=1024)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--pairs", type=int, default=15)
+    parser.add_argument("--variants", default="nominal,sensors,delay,all")
+    args = parser.parse_args()
+    names = args.variants.split(",")
+    n, steps = args.n, args.steps
+    batch = lambda tree: jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
+    gains, scenario = batch(load_preset("IAIBSMC", "hover")), batch(load_scenario("hover_d6").scenario)
+    vehicle = batch(q.PAPER_VEHICLE)
+    timing = q.make_timing(dt=1e-3, mse=(0.0, steps * 1e-3), horizon=steps * 1e-3)
+    values = fx.no_effects()._replace(
+        wind_mean=jnp.array([1.0, 0.5, 0.0]), wind_sigma=jnp.array([0.5, 0.5, 0.3]), wind_time=jnp.array([2.0, 2.0, 1.0]),
+        drag=jnp.asarray(0.3), sensor_std=jnp.full(12, 0.01), delay=jnp.asarray(2, jnp.int32))
+    programs = {}
+    for name in names:
+        options = q.SimulationOptions(n_steps=steps, effects=VARIANTS[name])
+        effects = values if VARIANTS[name].max_delay else values._replace(delay=jnp.asarray(0, jnp.int32))
+        call = (gains, scenario, jnp.arange(n), vehicle, vehicle, timing, options) + ((batch(effects),) if VARIANTS[name].active else ())
+        start = time.perf_counter()
+        compiled = simulate.simulate_rollouts.lower(*call).compile()
+        columns = simulate.as_columns(call)
+        jax.block_until_ready(compiled(*columns))
+        programs[name] = (compiled, columns)
+        print(f"{name}: compiled and run once in {time.perf_counter() - start:.1f} s", flush=True)
+    seconds = {name: [] for name in names}
+    for round_ in range(args.pairs):
+        for name in names if round_ % 2 == 0 else names[::-1]:
+            compiled, columns = programs[name]
+            start = time.process_time()
+            jax.block_until_ready(compiled(*columns))
+            seconds[name].append(time.process_time() - start)
+    base = np.asarray(seconds[names[0]])
+    print(f"\nN = {n}, {steps} steps, {args.pairs} alternating rounds; CPU us per step; jax {jax.__version__}, "
+          f"{os.cpu_count()} CPUs, {len(jax.devices())} device(s)")
+    print(f"| program | fastest us/step | median ratio to {names[0]} |\n|---|---:|---:|")
+    for name in names:
+        ratio = np.median(np.asarray(seconds[name]) / base)
+        print(f"| {name} | {min(seconds[name]) / steps * 1e6:.1f} | {ratio:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
