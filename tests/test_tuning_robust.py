@@ -56,15 +56,25 @@ def test_seed_s_flies_trial_s_of_the_study_draw():
 
 def test_zero_uncertainty_is_the_nominal_job_to_the_bit():
     """Robust blocks whose spreads and noise are all zero (the sensors, hence the effects, compiled
-    in) give the nominal job's loss and per-rollout objectives exactly; real spreads change them."""
+    in) fly the nominal job's rollouts exactly: every metric of the trajectory (errors, effort,
+    tilt, peak command, saturation, divergence) is the same to the bit. The actuator penalty, a
+    per-step function of the commanded rotor speeds that only the metrics compute, is fused
+    differently in the two programs and rounds its last bit differently (1 ulp of 11 here, since
+    the delay line of session 16), so it, the objective and the loss agree to float32 rounding.
+    Real spreads change them."""
     nominal = Problem(parse_tuning(tiny_table()))
     zero = Problem(parse_tuning(tiny_table(uncertainty={"mass": 0.0}, sensors={"position_std": 0.0})))
     assert zero.eval_options.effects.sensors and not nominal.eval_options.effects.sensors
     u = jnp.asarray(nominal.spec.initial())
     loss0, per0 = nominal.evaluate(u, SEEDS)
     loss1, per1 = zero.evaluate(u, SEEDS)
-    assert float(loss0) == float(loss1)
-    np.testing.assert_array_equal(np.asarray(per0["objective"]), np.asarray(per1["objective"]))
+    rounding = {"actuator", "objective"}
+    for name in per0:
+        if name not in rounding:
+            np.testing.assert_array_equal(np.asarray(per1[name]), np.asarray(per0[name]), err_msg=name)
+    for name in rounding:
+        np.testing.assert_allclose(np.asarray(per1[name]), np.asarray(per0[name]), rtol=4e-7, atol=0, err_msg=name)
+    np.testing.assert_allclose(float(loss1), float(loss0), rtol=4e-7, atol=0)
     spread = Problem(parse_tuning(tiny_table(uncertainty={"mass": 10.0, "inertia": 10.0}, sensors={"position_std": 0.0})))
     loss2, per2 = spread.evaluate(u, SEEDS)
     assert np.all(np.asarray(per2["objective"]) != np.asarray(per0["objective"]))
