@@ -33,6 +33,7 @@ import quadjax as q  # noqa: E402
 from quadjax import effects as fx  # noqa: E402
 from quadjax import simulate  # noqa: E402
 from quadjax.config import load_preset, load_scenario  # noqa: E402
+from quadjax.tree import broadcast  # noqa: E402
 
 VARIANTS = {
     "nominal": fx.EffectOptions(),
@@ -51,7 +52,7 @@ def main() -> None:
     args = parser.parse_args()
     names = args.variants.split(",")
     n, steps = args.n, args.steps
-    batch = lambda tree: jax.tree_util.tree_map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
+    batch = lambda tree: broadcast(tree, n)
     gains, scenario = batch(load_preset("IAIBSMC", "hover")), batch(load_scenario("hover_d6").scenario)
     vehicle = batch(q.PAPER_VEHICLE)
     timing = q.make_timing(dt=1e-3, mse=(0.0, steps * 1e-3), horizon=steps * 1e-3)
