@@ -70,7 +70,7 @@ def measure(n: int, steps: int, repeats: int):
     start = time.perf_counter()
     compiled = q.simulate_flat.lower(*args, options=options).compile()
     compile_s = time.perf_counter() - start
-    columns = jax.device_put(q.simulate.as_columns(args))  # the arguments as simulate_flat passes them
+    columns = jax.device_put(q.simulate_flat.arguments(*args)[0])  # the arguments as simulate_flat passes them
     run = lambda: jax.block_until_ready(compiled(*columns, options=options))
     run()
     best = min(_timed(run) for _ in range(repeats))

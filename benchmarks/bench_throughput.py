@@ -102,7 +102,7 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
     xla_bytes = None if memory is None else int(
         memory.temp_size_in_bytes + memory.argument_size_in_bytes + memory.output_size_in_bytes
     )
-    columns = jax.device_put(q.simulate.as_columns(args))  # the arguments as simulate_flat passes them
+    columns = jax.device_put(q.simulate_flat.arguments(*args)[0])  # the arguments as simulate_flat passes them
     run = lambda: jax.block_until_ready(compiled(*columns, options=options))
     start = time.perf_counter()
     metrics, _ = run()

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from quadjax.errors import ConfigError, FilesystemError
 from quadjax.io import atomic_write_bytes, atomic_write_text, check_output_folder
-from quadjax.simulate import MIN_PER_DEVICE, SimulationOptions, Timing, as_columns, simulate_rollouts
+from quadjax.simulate import MIN_PER_DEVICE, Shared, SimulationOptions, Timing, as_columns, simulate_rollouts
 
 MANIFEST = "manifest.json"
 # Bytes a rollout needs while its chunk runs, per float of carried state: the carry itself, the four
@@ -58,6 +58,8 @@ class Job:
     make_inputs(indices) returns (gains, scenarios, seeds, vehicles, models), each a pytree whose
     leaves have leading axis len(indices), for the rollouts with those global indices; a sixth
     element, when present, is the per-rollout ``effects.Effects`` passed on to ``simulate_rollouts``.
+    A reference common to the whole job is given once, as ``simulate.Shared`` (the same in every
+    chunk, so that every chunk runs the same program).
     keep: metric names to store (``diverged`` and ``divergence_time`` are always kept).
     identity: a JSON-able description of everything that determines the results (hashed).
     trajectory: optional; maps the chunk's stored trajectory (``TrajectorySample`` with leading
@@ -277,7 +279,9 @@ def make_runner(job: Job, chunk_size: int):
     """The compiled chunk function, with its inputs sharded over the local devices."""
     devices = jax.local_devices()
     mesh = Mesh(np.array(devices), ("batch",))
-    sharded = NamedSharding(mesh, PartitionSpec("batch"))
+    sharded, replicated = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    placement = lambda tree: jax.tree_util.tree_map(lambda x: replicated if isinstance(x, Shared) else sharded, tree,
+                                                    is_leaf=lambda x: isinstance(x, Shared))
     # A multiple of the device count, also when a job resumes on more devices than it started on
     # (the stored chunk size is kept, so that the chunk files stay the same).
     batch = -(-chunk_size // len(devices)) * len(devices)
@@ -286,7 +290,8 @@ def make_runner(job: Job, chunk_size: int):
 
     def run(indices: np.ndarray) -> dict:
         padded = np.concatenate([indices, np.full(batch - len(indices), indices[-1])])
-        inputs = jax.device_put(as_columns(job.make_inputs(padded)), sharded)  # each component its own array
+        inputs = as_columns(job.make_inputs(padded))  # each component its own array
+        inputs = jax.device_put(inputs, placement(inputs))
         if traced is None:
             metrics, _ = simulate_rollouts(*inputs[:5], job.timing, job.options, *inputs[5:])
             extra = {}

@@ -15,8 +15,10 @@ components (``_split``), so each is one contiguous array over the batch and ever
 emits is elementwise with unit stride (benchmarks/README.md: 3x over vmap of scan). The jitted
 entry points receive the per-rollout vectors already split (``Columns``), so the program does
 not copy them into place before its time loop (benchmarks/bench_compile.py). A program compiled
-ahead of time, ``simulate_flat.lower(*args, options=options).compile()``, is called with
-``as_columns(args)`` and ``options=options`` (any options of the same structure).
+ahead of time, ``simulate_flat.lower(*args, options=options).compile()``, is called with the
+arguments ``simulate_flat.arguments(*args, options=options)`` gives (any options of the same
+structure). A part of the parameters common to every rollout can be held once, ``Shared``: the
+step then computes what depends on it alone once for the batch (``share_common_reference``).
 
 Horizon (``n_steps``), ``save_every`` and the options' structure are static; gains, scenarios,
 seeds, vehicles, dt, metric windows and the options' numbers (``controller.tilt_limit``,
@@ -79,6 +81,84 @@ def _is_split(x) -> bool:
     return isinstance(x, (list, Columns))
 
 
+@jax.tree_util.register_pytree_node_class
+class Shared:
+    """A part of ``rollout.Params`` that every rollout of the batch has in common, held once, without
+    the batch axis (``tree``: that part's pytree as one rollout has it).
+
+    The step does not batch it (``vmap`` with ``in_axes=None``), so whatever the step computes
+    from shared parts alone is computed once for the whole batch: with the reference shared
+    (``share_common_reference``), the reference sample of each RK4 stage (four sin/cos pairs and
+    their derivatives) is a handful of scalar operations per step instead of a fused loop per value
+    over the batch, a sixth of the nominal step (benchmarks/README.md, session 17). The numbers
+    are those of the batched reference, bit for bit (``tests/test_simulate.py``).
+    """
+
+    def __init__(self, tree):
+        self.tree = tree
+
+    def tree_flatten(self):
+        return (self.tree,), None
+
+    @classmethod
+    def tree_unflatten(cls, _, children):
+        return cls(children[0])
+
+    def __repr__(self) -> str:
+        return f"Shared({self.tree!r})"
+
+
+def _is_shared(x) -> bool:
+    return isinstance(x, Shared)
+
+
+def map_batched(f, tree):
+    """``f`` applied to every batched leaf of ``tree`` (leading axis N); ``Shared`` parts as they are."""
+    return jax.tree_util.tree_map(lambda x: x if _is_shared(x) else f(x), tree, is_leaf=_is_shared)
+
+
+def _batched_leaves(tree) -> list:
+    return [x for x in jax.tree_util.tree_leaves(tree, is_leaf=_is_shared) if not _is_shared(x)]
+
+
+def _in_axes(tree):
+    """``vmap``'s in_axes for ``tree``: 0 for its batched leaves, None for its ``Shared`` parts."""
+    return jax.tree_util.tree_map(lambda x: None if _is_shared(x) else 0, tree, is_leaf=_is_shared)
+
+
+def _unshared(tree):
+    """``tree`` with every ``Shared`` part replaced by what it holds (inside the vmapped step)."""
+    return jax.tree_util.tree_map(lambda x: x.tree if _is_shared(x) else x, tree, is_leaf=_is_shared)
+
+
+def _over_batch(f, *trees):
+    """``vmap`` of ``f`` over the batch axis of the batched leaves of ``trees`` (``Shared`` parts unbatched)."""
+    return jax.vmap(f, in_axes=tuple(_in_axes(t) for t in trees))(*trees)
+
+
+def share_common_reference(tree):
+    """``tree`` with the reference of every batch of scenarios in it ``Shared`` where that reference
+    is known before tracing (concrete arrays) and the same for every rollout (or scenario).
+
+    The public entry points ``simulate_flat`` and ``simulate_batch`` do this to their arguments,
+    and the tuning loss to its job's scenarios: sweeps, studies and tuning jobs fly one reference
+    in all their rollouts. A reference that differs between rollouts, or that is traced, stays
+    batched (and gives the same numbers).
+    """
+
+    def share(scenarios):
+        if not isinstance(scenarios, Scenario) or _is_shared(scenarios.reference):
+            return scenarios
+        leaves = jax.tree_util.tree_leaves(scenarios.reference)
+        if not leaves or not all(_concrete(x) and np.ndim(x) >= 2 for x in leaves):
+            return scenarios
+        if not all(np.all(np.asarray(x) == np.asarray(x)[:1]) for x in leaves):
+            return scenarios
+        return scenarios._replace(reference=Shared(jax.tree_util.tree_map(lambda x: x[0], scenarios.reference)))
+
+    return jax.tree_util.tree_map(share, tree, is_leaf=lambda x: isinstance(x, Scenario))
+
+
 def _split(tree):
     """Every vector leaf as a list of its scalar components (0-d leaves, and ``Columns``, as they are).
 
@@ -103,8 +183,8 @@ def _columnwise(f, shared: int = 0, result=_split):
 
     def over_batch(*args):
         batched, common = args[: len(args) - shared], args[len(args) - shared :]
-        one = lambda *b: result(f(*map(_join, b), *common))
-        return jax.vmap(one)(*batched)
+        one = lambda *b: result(f(*(_unshared(_join(x)) for x in b), *common))
+        return _over_batch(one, *batched)
 
     return over_batch
 
@@ -124,7 +204,7 @@ def _along(devices, axis: int):
         spec = PartitionSpec(*([None] * axis), "batch")
         return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
 
-    return lambda tree: jax.tree_util.tree_map(constrain, tree)
+    return lambda tree: map_batched(constrain, tree)
 
 
 def run(p: ro.Params, dt, options: SimulationOptions):
@@ -139,7 +219,7 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     sharded along every chunk. A device gets at least ``MIN_PER_DEVICE`` rollouts (a batch of one
     is padded to two).
     """
-    n = jax.tree_util.tree_leaves(p)[0].shape[0]
+    n = _batched_leaves(p)[0].shape[0]
     devices = _batch_devices()
     d = len(devices) if devices else 1
     limit = _chunk_limit()
@@ -155,24 +235,27 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     def from_chunks(x):
         return jnp.reshape(jnp.swapaxes(x, 0, 1), (padded,) + x.shape[2:])[:n]
 
-    p = jax.tree_util.tree_map(pad, p)
+    p = map_batched(pad, p)
     if devices:  # split in contiguous blocks: each device's rollouts stay on it through the reshape
         p = _along(devices, 0)(p)
-    chunks = jax.tree_util.tree_map(to_chunks, p)
+    chunks = map_batched(to_chunks, p)
     if devices:
         chunks = _along(devices, 1)(chunks)
     if count == 1:
-        metrics, saved = _chunk(jax.tree_util.tree_map(lambda x: x[0], chunks), dt, options)
+        metrics, saved = _chunk(map_batched(lambda x: x[0], chunks), dt, options)
         unchunk = lambda x: x[:n]
     else:
-        metrics, saved = jax.lax.map(lambda q: _chunk(q, dt, options), chunks)
+        # lax.map maps every leaf it is given: the shared parts reach each chunk as constants.
+        holes = jax.tree_util.tree_map(lambda x: Shared(None) if _is_shared(x) else x, chunks, is_leaf=_is_shared)
+        fill = lambda q: jax.tree_util.tree_map(lambda h, x: x if _is_shared(x) else h, q, chunks, is_leaf=_is_shared)
+        metrics, saved = jax.lax.map(lambda q: _chunk(fill(q), dt, options), holes)
         unchunk = from_chunks
     return jax.tree_util.tree_map(unchunk, metrics), (None if saved is None else jax.tree_util.tree_map(unchunk, saved))
 
 
 def _chunk(p: ro.Params, dt, options: SimulationOptions):
     """N rollouts in one scan over time (see the module docstring)."""
-    columns = jax.vmap(_split)(p)  # computed once, before the loop
+    columns = jax.vmap(_split, in_axes=(_in_axes(p),), out_axes=_in_axes(p))(p)  # computed once, before the loop
     # A fresh noise sample is due at the multiples of the common hold period when there is one,
     # else at every step (drawing at a step inside an interval gives back the held sample). Both
     # reductions over the batch happen once, before the loop: a sharded batch then runs its
@@ -180,9 +263,9 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     # batch really skips the draw (threefry and an inverse erf), which costs more than the rest
     # of the disturbance.
     disturbances = p.scenario.disturbance
-    periods = jax.vmap(lambda d: noise_period(_join(d), dt))(disturbances)
+    periods = _over_batch(lambda d: noise_period(_unshared(_join(d)), dt), disturbances)
     period = jnp.where(jnp.min(periods) == jnp.max(periods), jnp.min(periods), 1)
-    noisy = jnp.any(jax.vmap(lambda d: has_noise(_join(d)))(disturbances))
+    noisy = jnp.any(_over_batch(lambda d: has_noise(_unshared(_join(d))), disturbances))
     draw = _columnwise(lambda q, k: ro.draw_noise(q, k, dt), shared=1)
     draw_effects = _columnwise(lambda q, k: ro.draw_effects_noise(q, k, dt, options), shared=1)
 
@@ -281,36 +364,58 @@ class jit_by_columns:
     """``jax.jit(fun, static_argnames=...)`` whose array arguments travel as ``as_columns``
     (``lower`` and ``_cache_size`` as jit's; ``fun`` must take ``Columns`` leaves, as
     ``run`` does). Traced arguments (a call under an outer jit or a transformation) pass
-    unchanged, and the program splits them itself."""
+    unchanged, and the program splits them itself. With ``share``, the arguments' common
+    reference is ``Shared`` first (``share_common_reference``); with ``columns=False`` the arrays
+    travel as they are."""
 
-    def __init__(self, fun, static_argnames=()):
+    def __init__(self, fun=None, static_argnames=(), share: bool = False, columns: bool = True):
+        if fun is None:  # used as @jit_by_columns(share=...)
+            self._settings = (static_argnames, share, columns)
+            return
         self._jitted = jax.jit(fun, static_argnames=static_argnames)
+        self._share, self._columns = share, columns
         functools.update_wrapper(self, fun)
 
+    def _arguments(self, args, kwargs):
+        if self._share:
+            args, kwargs = share_common_reference((args, kwargs))
+        return (as_columns(args), as_columns(kwargs)) if self._columns else (args, kwargs)
+
     def __call__(self, *args, **kwargs):
-        return self._jitted(*as_columns(args), **as_columns(kwargs))
+        if not hasattr(self, "_jitted"):  # the decorator's second call, with the function
+            static_argnames, share, columns = self._settings
+            return jit_by_columns(args[0], static_argnames, share, columns)
+        args, kwargs = self._arguments(args, kwargs)
+        return self._jitted(*args, **kwargs)
 
     def lower(self, *args, **kwargs):
-        return self._jitted.lower(*as_columns(args), **as_columns(kwargs))
+        args, kwargs = self._arguments(args, kwargs)
+        return self._jitted.lower(*args, **kwargs)
+
+    def arguments(self, *args, **kwargs) -> tuple:
+        """(args, kwargs) as the compiled program takes them: ``self.lower(*args, **kwargs).compile()``
+        is called with ``*a, **k`` where ``a, k = self.arguments(*args, **kwargs)``."""
+        return self._arguments(args, kwargs)
 
     def _cache_size(self) -> int:
         return self._jitted._cache_size()
 
 
 # Not by columns: its grid broadcasts each component to the N rollouts in a loop of its own either way.
-@jax.jit
+@jit_by_columns(share=True, columns=False)
 def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
 
     Returns (metrics, trajectory): every metric has shape (G, C, S); the trajectory (or None)
-    has leading axes (G, C, S, n_steps // save_every).
+    has leading axes (G, C, S, n_steps // save_every). A reference common to the C scenarios is
+    ``Shared`` (``share_common_reference``).
     """
     seeds = jnp.asarray(seeds)
     G = jax.tree_util.tree_leaves(gains)[0].shape[0]
-    C = jax.tree_util.tree_leaves(scenarios)[0].shape[0]
+    C = _batched_leaves(scenarios)[0].shape[0]
     S = seeds.shape[0]
     n = G * C * S
-    grid = lambda tree, axis: jax.tree_util.tree_map(
+    grid = lambda tree, axis: map_batched(
         lambda x: jnp.reshape(jnp.broadcast_to(jnp.expand_dims(x, [a for a in range(3) if a != axis]), (G, C, S) + x.shape[1:]), (n,) + x.shape[1:]),
         tree,
     )
@@ -321,9 +426,10 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     return jax.tree_util.tree_map(unflat, metrics), (None if saved is None else jax.tree_util.tree_map(unflat, saved))
 
 
-@jit_by_columns
+@jit_by_columns(share=True)
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
-    """N independent rollouts: gains, scenarios and seeds all with the same leading axis N."""
+    """N independent rollouts: gains, scenarios and seeds all with the same leading axis N (a
+    reference common to all of them is ``Shared``: ``share_common_reference``)."""
     n = jnp.shape(seeds)[0]
     p = params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n), broadcast(timing.windows, n), options)
     return run(p, timing.dt, options)
@@ -334,7 +440,8 @@ def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicl
                       effects: fx.Effects | None = None):
     """N independent rollouts with everything per rollout: gains, scenarios, seeds, simulated
     vehicles, the controllers' models and (optionally) the effects' parameters all have the same
-    leading axis N (the engine's unit)."""
+    leading axis N (the engine's unit), except a reference given as ``Shared``, which is used as
+    given: the engine decides once per job, so that every chunk runs the same program."""
     n = jnp.shape(seeds)[0]
     return run(params(gains, scenarios, seeds, vehicles, models, broadcast(timing.windows, n), options, effects), timing.dt, options)
 
@@ -351,7 +458,9 @@ def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, 
     the state at t = 0, save_every dt, 2 save_every dt, ...
     """
     one = lambda tree: None if tree is None else broadcast(tree, 1)
-    p = ro.Params(one(gains), one(scenario), jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
+    # Its reference is shared, as a batch's common one is, so that its numbers are that batch's.
+    scenario = one(scenario)._replace(reference=Shared(scenario.reference))
+    p = ro.Params(one(gains), scenario, jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
     if not options.effects.active and effects is not None:
         raise ValueError("effects were given, but options.effects compiles none in (see quadjax.effects.EffectOptions)")
     if options.effects.active and effects is None:

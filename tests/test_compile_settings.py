@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 
 import quadjax as q
-from quadjax.simulate import as_columns
 
 from conftest import QUICK_OPTIONS, XLA_DEFAULTS, preset, scenario, short_run
 
@@ -39,7 +38,7 @@ def _arguments(n: int):
 def _run(n: int, compiler_options: dict) -> dict:
     args = _arguments(n)
     compiled = q.simulate_flat.lower(*args).compile(compiler_options)
-    metrics, _ = compiled(*as_columns(args))
+    metrics, _ = compiled(*q.simulate_flat.arguments(*args)[0])
     return {name: np.asarray(value) for name, value in metrics.items()}
 
 

@@ -42,6 +42,8 @@ def _batch(gains, scenarios, seeds):
 
 
 def test_simulate_batch_equals_a_loop_of_rollouts():
+    """Each rollout alone holds its reference once (``simulate.Shared``); the batch, whose two
+    scenarios track different references, holds it per rollout: the same numbers, to the bit."""
     gains, scenarios = _gain_sets(), _scenarios()
     metrics, trajectory = _batch(gains, scenarios, SEEDS)
     assert metrics["mse_x"].shape == (3, 2, 2)
@@ -70,6 +72,22 @@ def test_simulate_flat_is_simulate_batch_flattened():
     )
     rearranged = jax.tree_util.tree_map(lambda x: x.reshape(3, 2, 2, *x.shape[1:]), flat)
     assert_tree_allclose(rearranged, batched, rtol=BATCH_RTOL, atol=BATCH_ATOL)
+
+
+def test_a_common_reference_is_held_once():
+    """``share_common_reference``: a reference that every rollout has in common becomes one
+    ``Shared`` copy (the rest untouched); one that differs between rollouts, or is traced, stays
+    per rollout."""
+    Shared = q.simulate.Shared
+    same, mixed = stack(scenario("hover_d5"), scenario("hover_d6")), stack(*_scenarios())
+    shared_same, shared_mixed = q.simulate.share_common_reference((same, {"inside": mixed}))
+    assert isinstance(shared_same.reference, Shared)
+    assert_tree_allclose(shared_same.reference.tree, scenario("hover_d5").reference, rtol=0.0, atol=0.0)
+    assert shared_same.disturbance is same.disturbance
+    assert shared_mixed["inside"].reference is mixed.reference
+    seen = []
+    jax.jit(lambda s: seen.append(q.simulate.share_common_reference(s).reference) or 0)(same)
+    assert not isinstance(seen[0], Shared)
 
 
 def test_jit_equals_eager(x64):

@@ -15,6 +15,7 @@ from quadjax.engine import Job, run_job, size_line
 from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
 from quadjax.tree import stack_numpy
 from quadjax.params import PAPER_VEHICLE
+from quadjax.simulate import Shared
 from quadjax.montecarlo.sampling import Trials, draw_trials
 from quadjax.montecarlo.spec import METRICS, Study, load_study
 from quadjax.montecarlo.analysis import Analysis
@@ -49,7 +50,7 @@ def build_job(study: Study, trials: Trials | None = None) -> Job:
         n = len(indices)
         pick = lambda tree: jax.tree_util.tree_map(lambda x: as_float(x[lvl, t]), tree)
         scenario = Scenario(
-            reference=jax.tree_util.tree_map(lambda x: as_float(np.broadcast_to(x, (n,) + x.shape)), reference),
+            reference=Shared(jax.tree_util.tree_map(as_float, reference)),  # the study's one reference, held once
             disturbance=pick(trials.disturbance),
             initial_position=as_float(trials.initial_position[lvl, t]),
             initial_velocity=as_float(trials.initial_velocity[lvl, t]),

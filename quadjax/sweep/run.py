@@ -12,6 +12,7 @@ from quadjax.config import load_scenario
 from quadjax.engine import Job, run_job, size_line
 from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
 from quadjax.params import PAPER_VEHICLE
+from quadjax.simulate import map_batched, share_common_reference
 from quadjax.sweep.points import GAIN_COLUMNS, gain_rows, preset_table, unflatten_gains
 from quadjax.sweep.report import rollout_labels, write_results
 from quadjax.sweep.spec import Sweep, load_sweep
@@ -22,14 +23,15 @@ def build_job(sweep: Sweep) -> Job:
     """The engine job: rollout i's gains, scenario and seed are computed when its chunk runs."""
     presets = preset_table(sweep)
     scenarios = [load_scenario(s).scenario for s in sweep.scenarios]
-    stacked = stack_numpy(scenarios)
+    # A reference common to all the sweep's scenarios is held once (``simulate.Shared``), in every chunk.
+    stacked = share_common_reference(stack_numpy(scenarios))
     seeds = np.asarray(sweep.seeds)
     vehicle, model = sweep.vehicle, PAPER_VEHICLE
 
     def make_inputs(indices):
         c, s, p, k = rollout_labels(sweep, indices)
         n = len(indices)
-        scen = jax.tree_util.tree_map(lambda x: jnp.asarray(x[s], dtype=float), stacked)
+        scen = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype=float), map_batched(lambda x: x[s], stacked))
         return unflatten_gains(gain_rows(sweep, presets, c, p)), scen, jnp.asarray(seeds[k]), broadcast(vehicle, n), broadcast(model, n)
 
     return Job(sweep.n_rollouts, make_inputs, sweep.timing, sweep.options, sweep.keep, sweep.identity)
