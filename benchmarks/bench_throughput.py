@@ -3,7 +3,9 @@
 Workload (issue 9): N rollouts of the paper's hover from the origin to (1, 0, 0) with
 the IAIBSMC hover gains (Table II) under hover_d6 (``--scenario``; d6 = pulse + step + sine +
 held noise on x over the base of eq. 39, eq. 45; issue 3 measured hover_d1), dt = 1e-3 s, RK4, command filter, measured K, all metrics accumulated in the scan carry, no
-trajectory stored. A rollout-step is one RK4 step of one rollout.
+trajectory stored. A rollout-step is one RK4 step of one rollout. The reference, and by default
+the one gain set, are common to the batch, and ``simulate_flat`` holds them once
+(``simulate.Shared``); ``--gains per-rollout`` gives every rollout its own gains, as a sweep does.
 
 Every measurement runs in a fresh worker process (so each reports its own compile time and
 peak RSS, and the XLA flags of the 2-device runs can be set before JAX starts):
@@ -84,8 +86,11 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
         lambda x: jax.device_put(jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), along_batch), tree
     )
     horizon = n_steps * DT
+    gains = batch(load_preset("IAIBSMC", "hover"))
+    if os.environ.get("BENCH_GAINS") == "per-rollout":  # a sweep's batch: c_i within 1 % of the preset's, one per rollout
+        gains = gains._replace(c_i=gains.c_i * jax.device_put(jnp.linspace(0.99, 1.01, n)[:, None], along_batch))
     args = (
-        batch(load_preset("IAIBSMC", "hover")),
+        gains,
         batch(load_scenario(os.environ.get("BENCH_SCENARIO", "hover_d6")).scenario),
         jax.device_put(jnp.arange(n), along_batch),
         jax.device_put(q.PAPER_VEHICLE, replicated),
@@ -210,6 +215,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="1000,10000", help="comma-separated N")
     parser.add_argument("--scenario", default="hover_d6", help="scenario of configs/scenarios (default hover_d6)")
+    parser.add_argument("--gains", choices=("one", "per-rollout"), default="one",
+                        help="one gain set for every rollout, held once as a study's chunk holds it (default), or "
+                             "one per rollout as in a sweep (the preset's with c_i spread by 1 %%)")
     parser.add_argument("--horizon", type=float, default=1.0, help="simulated seconds per rollout (dt = 1e-3 s)")
     parser.add_argument("--long-horizon", type=float, default=4.0, help="second horizon of the memory check, s")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs per worker (best is reported)")
@@ -226,6 +234,7 @@ def main(argv=None):
         return
 
     os.environ["BENCH_SCENARIO"] = args.scenario  # the workers inherit it
+    os.environ["BENCH_GAINS"] = args.gains
     sizes = [int(s) for s in args.sizes.split(",")]
     n_steps = int(round(args.horizon / DT))
     print(f"hover IAIBSMC, {args.scenario}, float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
@@ -255,7 +264,8 @@ def main(argv=None):
         "",
         f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; "
         f"Python {platform.python_version()}, jax {jax.__version__}, NumPy {__import__('numpy').__version__}. "
-        f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics. "
+        f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics, "
+        f"{'one gain set and one reference held once for the batch' if args.gains == 'one' else 'gains per rollout, the reference held once'}. "
         f"Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
         "",
         table(rows),

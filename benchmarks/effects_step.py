@@ -7,8 +7,8 @@ program differ by 5-13 %; runs a second apart in one process do not (benchmarks/
 session 16).
 
 Workload: hover_d6 with IAIBSMC's hover gains, ``simulate_rollouts`` at dt = 1 ms on one device,
-N rollouts of ``--steps`` steps, the reference held once as the study holds it (``simulate.Shared``;
-the variants named ``*_batched_reference`` give it per rollout). Effects (the default study's
+N rollouts of ``--steps`` steps, the reference and the gains held once as the study holds them
+(``simulate.Shared``; the variants named ``*_per_rollout`` give them per rollout). Effects (the default study's
 kinds, fixed values):
     sensors   noise of std 0.01 on all 12 channels, drawn every step, no delay
     delay     the same with a 2-step delay
@@ -43,9 +43,9 @@ VARIANTS = {
     "delay": fx.EffectOptions(sensors=True, max_delay=2),
     "all": fx.EffectOptions(wind=True, rotors=True, sensors=True, max_delay=2),
 }
-# The same programs with the reference given per rollout instead of held once (``simulate.Shared``,
-# as the study holds it): what sharing the reference saves.
-VARIANTS.update({f"{name}_batched_reference": options for name, options in list(VARIANTS.items())})
+# The same programs with the reference and the gains given per rollout instead of held once
+# (``simulate.Shared``, as the study holds them): what sharing them saves.
+VARIANTS.update({f"{name}_per_rollout": options for name, options in list(VARIANTS.items())})
 
 
 def main() -> None:
@@ -53,7 +53,7 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=1024)
     parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--pairs", type=int, default=15)
-    parser.add_argument("--variants", default="nominal,sensors,delay,all,nominal_batched_reference,all_batched_reference")
+    parser.add_argument("--variants", default="nominal,sensors,delay,all,nominal_per_rollout,all_per_rollout")
     args = parser.parse_args()
     names = args.variants.split(",")
     n, steps = args.n, args.steps
@@ -69,8 +69,8 @@ def main() -> None:
         options = q.SimulationOptions(n_steps=steps, effects=VARIANTS[name])
         effects = values if VARIANTS[name].max_delay else values._replace(delay=jnp.asarray(0, jnp.int32))
         call = (gains, scenario, jnp.arange(n), vehicle, vehicle, timing, options) + ((batch(effects),) if VARIANTS[name].active else ())
-        if not name.endswith("_batched_reference"):
-            call = simulate.share_common_reference(call)  # the study's one reference, held once (as montecarlo.run does)
+        if not name.endswith("_per_rollout"):
+            call = simulate.share_common(call)  # the study's one reference and gain set, held once (as montecarlo.run does)
         start = time.perf_counter()
         compiled = simulate.simulate_rollouts.lower(*call).compile()
         columns = simulate.as_columns(call)

@@ -66,6 +66,10 @@ class Job:
         axes (N, T); needs options.save_every > 0) to {name: (N, ...) array} kept per rollout. It
         runs inside the chunk's compiled function, so only what it returns is ever materialised
         (a Monte Carlo study keeps a decimated error signal, not 10,000 whole trajectories).
+    group: 0, or the number of consecutive rollouts that have a part in common (a study's trials
+        of one controller share its gains): the chunks are then sized so that none straddles two
+        groups, where such a size fits (``chunk_size_for``), and ``make_inputs`` can hold the part
+        once per chunk (``simulate.Shared``).
     """
 
     n_rollouts: int
@@ -75,6 +79,7 @@ class Job:
     keep: tuple
     identity: dict
     trajectory: Callable | None = None
+    group: int = 0
 
     @property
     def digest(self) -> str:
@@ -105,13 +110,18 @@ def size_line(n_rollouts: int, values_per_rollout: int, table_cells_per_rollout:
     return line
 
 
-def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, save_every: int = 0, n_steps: int = 0) -> int:
+def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, save_every: int = 0, n_steps: int = 0,
+                   group: int = 0) -> int:
     """Rollouts per chunk: the fewest chunks whose estimated memory fits the budget, as equal as
     one compiled shape allows (a multiple of the device count), so that the padded last chunk
     computes as few extra rollouts as possible (30,000 rollouts within room for 22,017 run as
     2 chunks of 15,000, not 22,017 and a second 22,017 of which 14,034 are padding). A device
     gets at least ``simulate.MIN_PER_DEVICE`` rollouts of a chunk, what ``simulate.run`` would pad
-    a smaller share to anyway (so a budget with room for one rollout per device holds two)."""
+    a smaller share to anyway (so a budget with room for one rollout per device holds two).
+
+    With ``group`` (``Job.group``), the largest divisor of the group that fits, is a multiple of the
+    device count and gives at most twice the chunks of the rule above, so that no chunk straddles
+    two groups; the rule above where there is none."""
     per_rollout = BYTES_PER_ROLLOUT + (4 * 40 * (n_steps // save_every) if save_every else 0)
     fit = int(memory_budget_mb * 2**20 // per_rollout)
     if fit < 1:
@@ -121,7 +131,13 @@ def chunk_size_for(n_rollouts: int, memory_budget_mb: float, n_devices: int, sav
         )
     fit = max(fit // n_devices, MIN_PER_DEVICE) * n_devices
     chunks = math.ceil(max(n_rollouts, 1) / fit)
-    return max(math.ceil(math.ceil(max(n_rollouts, 1) / chunks) / n_devices), MIN_PER_DEVICE) * n_devices
+    size = max(math.ceil(math.ceil(max(n_rollouts, 1) / chunks) / n_devices), MIN_PER_DEVICE) * n_devices
+    if group and n_rollouts % group == 0:
+        for k in range(math.ceil(group / fit), 2 * math.ceil(group / size) + 1):
+            aligned = group // k
+            if group % k == 0 and aligned % n_devices == 0 and aligned >= MIN_PER_DEVICE * n_devices:
+                return aligned
+    return size
 
 
 def initialize_distributed(coordinator: str | None = None, num_processes: int | None = None, process_id: int | None = None) -> None:
@@ -316,7 +332,7 @@ def run_job(job: Job, out_dir, *, memory_budget_mb: float = DEFAULT_MEMORY_BUDGE
     out = Path(out_dir)
     stream = stream or sys.stderr  # looked up per call: notebooks and test capture replace sys.stderr
     n_devices = len(jax.local_devices())
-    chunk_size = chunk_size_for(job.n_rollouts, memory_budget_mb, n_devices, job.options.save_every, job.options.n_steps)
+    chunk_size = chunk_size_for(job.n_rollouts, memory_budget_mb, n_devices, job.options.save_every, job.options.n_steps, job.group)
     chunk_size = prepare_folder(out, job, chunk_size, resume) if jax.process_count() == 1 else _prepare_shared(out, job, chunk_size, resume)
     n_chunks = math.ceil(job.n_rollouts / chunk_size)
     mine = [i for i in range(n_chunks) if i % jax.process_count() == jax.process_index()]

@@ -18,7 +18,7 @@ not copy them into place before its time loop (benchmarks/bench_compile.py). A p
 ahead of time, ``simulate_flat.lower(*args, options=options).compile()``, is called with the
 arguments ``simulate_flat.arguments(*args, options=options)`` gives (any options of the same
 structure). A part of the parameters common to every rollout can be held once, ``Shared``: the
-step then computes what depends on it alone once for the batch (``share_common_reference``).
+step then computes what depends on it alone once for the batch (``share_common``).
 
 Horizon (``n_steps``), ``save_every`` and the options' structure are static; gains, scenarios,
 seeds, vehicles, dt, metric windows and the options' numbers (``controller.tilt_limit``,
@@ -88,7 +88,7 @@ class Shared:
 
     The step does not batch it (``vmap`` with ``in_axes=None``), so whatever the step computes
     from shared parts alone is computed once for the whole batch: with the reference shared
-    (``share_common_reference``), the reference sample of each RK4 stage (four sin/cos pairs and
+    (``share_common``), the reference sample of each RK4 stage (four sin/cos pairs and
     their derivatives) is a handful of scalar operations per step instead of a fused loop per value
     over the batch, a sixth of the nominal step (benchmarks/README.md, session 17). The numbers
     are those of the batched reference, bit for bit (``tests/test_simulate.py``).
@@ -136,27 +136,34 @@ def _over_batch(f, *trees):
     return jax.vmap(f, in_axes=tuple(_in_axes(t) for t in trees))(*trees)
 
 
-def share_common_reference(tree):
-    """``tree`` with the reference of every batch of scenarios in it ``Shared`` where that reference
-    is known before tracing (concrete arrays) and the same for every rollout (or scenario).
+def share_common(tree):
+    """``tree`` with the parts every rollout has in common ``Shared``: the reference of every batch of
+    scenarios in it, and every batch of gains, where it is known before tracing (concrete arrays)
+    and the same for every rollout (or scenario).
 
-    The public entry points ``simulate_flat`` and ``simulate_batch`` do this to their arguments,
-    and the tuning loss to its job's scenarios: sweeps, studies and tuning jobs fly one reference
-    in all their rollouts. A reference that differs between rollouts, or that is traced, stays
-    batched (and gives the same numbers).
+    The public entry points ``simulate_flat`` and ``simulate_batch`` do this to their arguments
+    (a sweep and a study hold their one reference so themselves, per job). Parts that differ
+    between rollouts, or are traced, stay batched, and give the same numbers.
     """
 
-    def share(scenarios):
-        if not isinstance(scenarios, Scenario) or _is_shared(scenarios.reference):
-            return scenarios
-        leaves = jax.tree_util.tree_leaves(scenarios.reference)
-        if not leaves or not all(_concrete(x) and np.ndim(x) >= 2 for x in leaves):
-            return scenarios
+    def common(tree):
+        leaves = jax.tree_util.tree_leaves(tree)
+        if not leaves or not all(_concrete(x) and np.ndim(x) >= 1 for x in leaves):
+            return None
         if not all(np.all(np.asarray(x) == np.asarray(x)[:1]) for x in leaves):
-            return scenarios
-        return scenarios._replace(reference=Shared(jax.tree_util.tree_map(lambda x: x[0], scenarios.reference)))
+            return None
+        return Shared(jax.tree_util.tree_map(lambda x: x[0], tree))
 
-    return jax.tree_util.tree_map(share, tree, is_leaf=lambda x: isinstance(x, Scenario))
+    def share(part):
+        if isinstance(part, Scenario) and not _is_shared(part.reference) and np.ndim(jax.tree_util.tree_leaves(part.reference)[0]) >= 2:
+            shared = common(part.reference)
+            return part if shared is None else part._replace(reference=shared)
+        if isinstance(part, Gains) and np.ndim(part.delta) >= 1:
+            shared = common(part)
+            return part if shared is None else shared
+        return part
+
+    return jax.tree_util.tree_map(share, tree, is_leaf=lambda x: isinstance(x, (Scenario, Gains)))
 
 
 def _split(tree):
@@ -365,7 +372,7 @@ class jit_by_columns:
     (``lower`` and ``_cache_size`` as jit's; ``fun`` must take ``Columns`` leaves, as
     ``run`` does). Traced arguments (a call under an outer jit or a transformation) pass
     unchanged, and the program splits them itself. With ``share``, the arguments' common
-    reference is ``Shared`` first (``share_common_reference``); with ``columns=False`` the arrays
+    reference is ``Shared`` first (``share_common``); with ``columns=False`` the arrays
     travel as they are."""
 
     def __init__(self, fun=None, static_argnames=(), share: bool = False, columns: bool = True):
@@ -378,7 +385,7 @@ class jit_by_columns:
 
     def _arguments(self, args, kwargs):
         if self._share:
-            args, kwargs = share_common_reference((args, kwargs))
+            args, kwargs = share_common((args, kwargs))
         return (as_columns(args), as_columns(kwargs)) if self._columns else (args, kwargs)
 
     def __call__(self, *args, **kwargs):
@@ -407,11 +414,11 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
 
     Returns (metrics, trajectory): every metric has shape (G, C, S); the trajectory (or None)
-    has leading axes (G, C, S, n_steps // save_every). A reference common to the C scenarios is
-    ``Shared`` (``share_common_reference``).
+    has leading axes (G, C, S, n_steps // save_every). A reference common to the C scenarios, and
+    a single gain set (G = 1), are held once (``share_common``).
     """
     seeds = jnp.asarray(seeds)
-    G = jax.tree_util.tree_leaves(gains)[0].shape[0]
+    G = 1 if _is_shared(gains) else jax.tree_util.tree_leaves(gains)[0].shape[0]  # one gain set is held once
     C = _batched_leaves(scenarios)[0].shape[0]
     S = seeds.shape[0]
     n = G * C * S
@@ -429,7 +436,7 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
 @jit_by_columns(share=True)
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N (a
-    reference common to all of them is ``Shared``: ``share_common_reference``)."""
+    reference common to all of them is ``Shared``: ``share_common``)."""
     n = jnp.shape(seeds)[0]
     p = params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n), broadcast(timing.windows, n), options)
     return run(p, timing.dt, options)
@@ -458,9 +465,9 @@ def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, 
     the state at t = 0, save_every dt, 2 save_every dt, ...
     """
     one = lambda tree: None if tree is None else broadcast(tree, 1)
-    # Its reference is shared, as a batch's common one is, so that its numbers are that batch's.
+    # Its reference and gains are shared, as a batch's common ones are (the same numbers).
     scenario = one(scenario)._replace(reference=Shared(scenario.reference))
-    p = ro.Params(one(gains), scenario, jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
+    p = ro.Params(Shared(gains), scenario, jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
     if not options.effects.active and effects is not None:
         raise ValueError("effects were given, but options.effects compiles none in (see quadjax.effects.EffectOptions)")
     if options.effects.active and effects is None:

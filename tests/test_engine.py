@@ -136,6 +136,18 @@ def test_chunk_size_from_memory_budget():
     assert engine.DEFAULT_MEMORY_BUDGET_MB * 2**20 // engine.BYTES_PER_ROLLOUT >= 10_000  # the default fits N = 10,000
 
 
+def test_chunks_never_straddle_two_groups_where_a_size_fits():
+    """``Job.group``: a study's four controllers of 10,000 trials each run as chunks of one
+    controller (its gains held once), not two chunks of 20,000 that each hold two."""
+    room = 32_000 * engine.BYTES_PER_ROLLOUT / 2**20
+    assert chunk_size_for(40_000, room, 2) == 20_000
+    assert chunk_size_for(40_000, room, 2, group=10_000) == 10_000
+    assert chunk_size_for(40_000, room / 10, 2, group=10_000) == 2_500  # the largest divisor that fits
+    assert chunk_size_for(40_000, room / 10, 3, group=10_000) == chunk_size_for(40_000, room / 10, 3)  # none splits over 3 devices
+    assert chunk_size_for(30, 100.0, 2, group=15) == 30  # 15 rollouts do not split over 2 devices
+    assert chunk_size_for(64, 100.0, 2, group=16) == 16
+
+
 def test_last_chunk_is_padded_and_nothing_recompiles(tmp_path, spy, reference):
     _, _, expected = reference
     path = write_config(tmp_path)

@@ -360,6 +360,21 @@ def test_zero_spread_and_no_extra_disturbance_equal_the_nominal_simulation_exact
     assert len(set(np.round(analysis.metrics["mse_x"][0, 0], 12))) == n  # the seeds' noise really differs
 
 
+def test_a_chunk_of_one_controller_holds_its_gains_and_reference_once(zero_run):
+    """The study's one reference is held once in every chunk, and so are the gains of a chunk whose
+    trials are all one controller's (the engine sizes chunks so, ``Job.group``); a chunk that
+    straddles two controllers gives its gains per rollout (the same numbers: the test above)."""
+    study = zero_run[3].study
+    job = mc.build_job(study)
+    per = study.n_rollouts // len(study.controllers)
+    assert job.group == per
+    one = job.make_inputs(np.arange(per, 2 * per))
+    assert isinstance(one[0], quadjax.simulate.Shared) and isinstance(one[1].reference, quadjax.simulate.Shared)
+    np.testing.assert_array_equal(one[0].tree.c_i, load_preset(study.controllers[1], "hover").c_i)
+    straddling = job.make_inputs(np.arange(per - 1, per + 1))
+    assert not isinstance(straddling[0], quadjax.simulate.Shared) and straddling[0].c_i.shape == (2, 6)
+
+
 def test_same_seed_same_tables_and_resume_after_an_interruption(zero_run, tmp_path, monkeypatch):
     path, ref_out, _, _ = zero_run
     real = engine.make_runner

@@ -74,20 +74,24 @@ def test_simulate_flat_is_simulate_batch_flattened():
     assert_tree_allclose(rearranged, batched, rtol=BATCH_RTOL, atol=BATCH_ATOL)
 
 
-def test_a_common_reference_is_held_once():
-    """``share_common_reference``: a reference that every rollout has in common becomes one
+def test_common_parts_are_held_once():
+    """``share_common``: a reference, or a gain set, that every rollout has in common becomes one
     ``Shared`` copy (the rest untouched); one that differs between rollouts, or is traced, stays
     per rollout."""
     Shared = q.simulate.Shared
     same, mixed = stack(scenario("hover_d5"), scenario("hover_d6")), stack(*_scenarios())
-    shared_same, shared_mixed = q.simulate.share_common_reference((same, {"inside": mixed}))
-    assert isinstance(shared_same.reference, Shared)
-    assert_tree_allclose(shared_same.reference.tree, scenario("hover_d5").reference, rtol=0.0, atol=0.0)
-    assert shared_same.disturbance is same.disturbance
-    assert shared_mixed["inside"].reference is mixed.reference
+    one_gain_set, gain_sets = stack(*[preset("IAIBSMC")] * 3), stack(*_gain_sets())
+    shared = q.simulate.share_common((same, {"inside": mixed}, one_gain_set, gain_sets))
+    assert isinstance(shared[0].reference, Shared)
+    assert_tree_allclose(shared[0].reference.tree, scenario("hover_d5").reference, rtol=0.0, atol=0.0)
+    assert shared[0].disturbance is same.disturbance
+    assert shared[1]["inside"].reference is mixed.reference
+    assert isinstance(shared[2], Shared)
+    assert_tree_allclose(shared[2].tree, preset("IAIBSMC"), rtol=0.0, atol=0.0)
+    assert shared[3] is gain_sets
     seen = []
-    jax.jit(lambda s: seen.append(q.simulate.share_common_reference(s).reference) or 0)(same)
-    assert not isinstance(seen[0], Shared)
+    jax.jit(lambda s: seen.append(q.simulate.share_common(s)) or 0)((same, one_gain_set))
+    assert not isinstance(seen[0][0].reference, Shared) and not isinstance(seen[0][1], Shared)
 
 
 def test_jit_equals_eager(x64):

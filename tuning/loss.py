@@ -232,9 +232,9 @@ def indexed_rollouts(gains: Gains, scenarios: Scenario, windows: LossWindows, sc
     scenario ``scenario[i]`` of ``scenarios`` (leading axis C, with windows of the same axis) with seed
     ``seeds[i]``; for a robust job (``draws``: ``tuning.uncertainty.Draws``) also the vehicle and
     inputs drawn for that scenario and seed."""
-    # A reference common to the job's scenarios (known here: the job's constants) is held once.
-    scenarios = simulate.share_common_reference(scenarios)
-    pick = lambda tree: simulate.map_batched(lambda x: x[scenario], tree)
+    # The reference stays per rollout (not ``simulate.Shared``): held once, the loss alone ran 0.93 x
+    # but the forward-mode gradient 1.1-1.2 x as long (benchmarks/README.md, session 17).
+    pick = lambda tree: jax.tree_util.tree_map(lambda x: x[scenario], tree)
     perturbation = None
     if draws is not None:
         from tuning.uncertainty import pick as pick_draws

@@ -56,14 +56,17 @@ def build_job(study: Study, trials: Trials | None = None) -> Job:
             initial_velocity=as_float(trials.initial_velocity[lvl, t]),
         )
         models = jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), nominal)
-        inputs = (jax.tree_util.tree_map(lambda x: as_float(x[c]), gains), scenario, jnp.asarray(trials.seeds[t]), pick(trials.vehicles), models)
+        # A chunk of one controller's trials (the engine sizes chunks so: Job.group) holds its gains once.
+        one = np.all(c == c[0])
+        chunk_gains = Shared(jax.tree_util.tree_map(lambda x: as_float(x[c[0]]), gains)) if one else jax.tree_util.tree_map(lambda x: as_float(x[c]), gains)
+        inputs = (chunk_gains, scenario, jnp.asarray(trials.seeds[t]), pick(trials.vehicles), models)
         if with_effects:
             effects = pick(trials.effects)._replace(delay=jnp.asarray(trials.effects.delay[lvl, t], jnp.int32))
             inputs = inputs + (effects,)
         return inputs
 
     return Job(study.n_rollouts, make_inputs, study.timing, study.options, METRICS, study.identity,
-               trajectory=tracking_error if study.save_every else None)
+               trajectory=tracking_error if study.save_every else None, group=study.n_rollouts // study.shape[0])
 
 
 def run(study: Study, out_dir, *, resume: bool = False, progress: bool = True, resume_hint: str = "") -> tuple[dict, Analysis | None]:

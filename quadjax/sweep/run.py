@@ -12,7 +12,7 @@ from quadjax.config import load_scenario
 from quadjax.engine import Job, run_job, size_line
 from quadjax.errors import EXIT_INTERRUPTED, FilesystemError
 from quadjax.params import PAPER_VEHICLE
-from quadjax.simulate import map_batched, share_common_reference
+from quadjax.simulate import map_batched, share_common
 from quadjax.sweep.points import GAIN_COLUMNS, gain_rows, preset_table, unflatten_gains
 from quadjax.sweep.report import rollout_labels, write_results
 from quadjax.sweep.spec import Sweep, load_sweep
@@ -24,7 +24,7 @@ def build_job(sweep: Sweep) -> Job:
     presets = preset_table(sweep)
     scenarios = [load_scenario(s).scenario for s in sweep.scenarios]
     # A reference common to all the sweep's scenarios is held once (``simulate.Shared``), in every chunk.
-    stacked = share_common_reference(stack_numpy(scenarios))
+    stacked = share_common(stack_numpy(scenarios))
     seeds = np.asarray(sweep.seeds)
     vehicle, model = sweep.vehicle, PAPER_VEHICLE
 
