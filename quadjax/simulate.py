@@ -353,18 +353,32 @@ def _concrete(x) -> bool:
 
 
 def as_columns(tree):
-    """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices); the rest
-    as it is. The compiled program then receives each per-rollout component as its own argument
-    instead of copying it out of an (N, k) block in a loop of its own: a quarter fewer fused loops
+    """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices), and every
+    concrete vector in a ``Shared`` part as ``Columns`` of its scalars; the rest as it is. The
+    compiled program then receives each per-rollout component (each shared scalar) as its own
+    argument instead of copying it out of a block in a loop of its own: a quarter fewer fused loops
     in the default program, a sixth less XLA compilation (benchmarks/bench_compile.py)."""
 
-    def split(x):
-        if _concrete(x) and np.ndim(x) >= 2 and not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+    key = lambda x: jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+    def batched(x):  # (N, k, ...) -> k arrays (N, ...)
+        if _concrete(x) and np.ndim(x) >= 2 and not key(x):
             host = np.asarray(x)
             return Columns(host[:, i] for i in range(host.shape[1]))
         return x
 
-    return jax.tree_util.tree_map(split, tree, is_leaf=lambda x: isinstance(x, Columns))
+    def shared(x):  # (k,) -> k scalars
+        if _concrete(x) and np.ndim(x) == 1 and not key(x):
+            host = np.asarray(x)
+            return Columns(host[i] for i in range(host.shape[0]))
+        return x
+
+    def columns(x):
+        if _is_shared(x):
+            return Shared(jax.tree_util.tree_map(shared, x.tree, is_leaf=lambda v: isinstance(v, Columns)))
+        return batched(x)
+
+    return jax.tree_util.tree_map(columns, tree, is_leaf=lambda x: isinstance(x, (Columns, Shared)))
 
 
 class jit_by_columns:
