@@ -70,7 +70,10 @@ def main() -> None:
         effects = values if VARIANTS[name].max_delay else values._replace(delay=jnp.asarray(0, jnp.int32))
         call = (gains, scenario, jnp.arange(n), vehicle, vehicle, timing, options) + ((batch(effects),) if VARIANTS[name].active else ())
         if not name.endswith("_per_rollout"):
-            call = simulate.share_common(call)  # the study's one reference and gain set, held once (as montecarlo.run does)
+            # The study's one reference and a chunk's one gain set held once, as montecarlo.run holds
+            # them; its disturbances are drawn per trial, so they stay per rollout.
+            shared_scenario = scenario._replace(reference=simulate.Shared(load_scenario("hover_d6").scenario.reference))
+            call = (simulate.Shared(load_preset("IAIBSMC", "hover")), shared_scenario) + call[2:]
         start = time.perf_counter()
         compiled = simulate.simulate_rollouts.lower(*call).compile()
         columns = simulate.as_columns(call)

@@ -132,14 +132,18 @@ def _unshared(tree):
 
 
 def _over_batch(f, *trees):
-    """``vmap`` of ``f`` over the batch axis of the batched leaves of ``trees`` (``Shared`` parts unbatched)."""
+    """``vmap`` of ``f`` over the batch axis of the batched leaves of ``trees`` (``Shared`` parts
+    unbatched); ``f`` itself, once, where every part is shared."""
+    if not any(_batched_leaves(t) for t in trees):
+        return f(*trees)
     return jax.vmap(f, in_axes=tuple(_in_axes(t) for t in trees))(*trees)
 
 
 def share_common(tree):
-    """``tree`` with the parts every rollout has in common ``Shared``: the reference of every batch of
-    scenarios in it, and every batch of gains, where it is known before tracing (concrete arrays)
-    and the same for every rollout (or scenario).
+    """``tree`` with the parts every rollout has in common ``Shared``: the reference and the
+    disturbance of every batch of scenarios in it, and every batch of gains, where it is known
+    before tracing (concrete arrays) and the same for every rollout (or scenario). (A shared
+    disturbance's noise is still each rollout's own: it is drawn from the rollout's key.)
 
     The public entry points ``simulate_flat`` and ``simulate_batch`` do this to their arguments
     (a sweep and a study hold their one reference so themselves, per job). Parts that differ
@@ -155,9 +159,13 @@ def share_common(tree):
         return Shared(jax.tree_util.tree_map(lambda x: x[0], tree))
 
     def share(part):
-        if isinstance(part, Scenario) and not _is_shared(part.reference) and np.ndim(jax.tree_util.tree_leaves(part.reference)[0]) >= 2:
-            shared = common(part.reference)
-            return part if shared is None else part._replace(reference=shared)
+        if isinstance(part, Scenario):
+            for name in ("reference", "disturbance"):  # the initial state is read once: per rollout
+                value = getattr(part, name)
+                if not _is_shared(value) and np.ndim(jax.tree_util.tree_leaves(value)[0]) >= 2:
+                    shared = common(value)
+                    part = part if shared is None else part._replace(**{name: shared})
+            return part
         if isinstance(part, Gains) and np.ndim(part.delta) >= 1:
             shared = common(part)
             return part if shared is None else shared
@@ -479,8 +487,8 @@ def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, 
     the state at t = 0, save_every dt, 2 save_every dt, ...
     """
     one = lambda tree: None if tree is None else broadcast(tree, 1)
-    # Its reference and gains are shared, as a batch's common ones are (the same numbers).
-    scenario = one(scenario)._replace(reference=Shared(scenario.reference))
+    # Its reference, disturbance and gains are shared, as a batch's common ones are (the same numbers).
+    scenario = one(scenario)._replace(reference=Shared(scenario.reference), disturbance=Shared(scenario.disturbance))
     p = ro.Params(Shared(gains), scenario, jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
     if not options.effects.active and effects is not None:
         raise ValueError("effects were given, but options.effects compiles none in (see quadjax.effects.EffectOptions)")

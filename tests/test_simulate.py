@@ -75,7 +75,7 @@ def test_simulate_flat_is_simulate_batch_flattened():
 
 
 def test_common_parts_are_held_once():
-    """``share_common``: a reference, or a gain set, that every rollout has in common becomes one
+    """``share_common``: a reference, disturbance or gain set that every rollout has in common becomes one
     ``Shared`` copy (the rest untouched); one that differs between rollouts, or is traced, stays
     per rollout."""
     Shared = q.simulate.Shared
@@ -89,6 +89,9 @@ def test_common_parts_are_held_once():
     assert isinstance(shared[2], Shared)
     assert_tree_allclose(shared[2].tree, preset("IAIBSMC"), rtol=0.0, atol=0.0)
     assert shared[3] is gain_sets
+    twice = q.simulate.share_common(stack(scenario("hover_d6"), scenario("hover_d6")))
+    assert isinstance(twice.reference, Shared) and isinstance(twice.disturbance, Shared)
+    assert twice.initial_position.shape == (2, 6)  # read once, at t = 0: stays per rollout
     seen = []
     jax.jit(lambda s: seen.append(q.simulate.share_common(s)) or 0)((same, one_gain_set))
     assert not isinstance(seen[0][0].reference, Shared) and not isinstance(seen[0][1], Shared)

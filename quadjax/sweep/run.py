@@ -23,7 +23,7 @@ def build_job(sweep: Sweep) -> Job:
     """The engine job: rollout i's gains, scenario and seed are computed when its chunk runs."""
     presets = preset_table(sweep)
     scenarios = [load_scenario(s).scenario for s in sweep.scenarios]
-    # A reference common to all the sweep's scenarios is held once (``simulate.Shared``), in every chunk.
+    # A reference or disturbance common to all the sweep's scenarios is held once (``simulate.Shared``), in every chunk.
     stacked = share_common(stack_numpy(scenarios))
     seeds = np.asarray(sweep.seeds)
     vehicle, model = sweep.vehicle, PAPER_VEHICLE
