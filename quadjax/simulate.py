@@ -360,31 +360,26 @@ def _concrete(x) -> bool:
     return isinstance(x, np.ndarray) or (isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer))
 
 
-def as_columns(tree):
-    """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices), and every
-    concrete vector in a ``Shared`` part as ``Columns`` of its scalars; the rest as it is. The
-    compiled program then receives each per-rollout component (each shared scalar) as its own
-    argument instead of copying it out of a block in a loop of its own: a quarter fewer fused loops
-    in the default program, a sixth less XLA compilation (benchmarks/bench_compile.py)."""
+def as_columns(tree, batched: bool = True):
+    """Every concrete array leaf of two or more axes as ``Columns`` (host NumPy slices; with
+    ``batched=False`` not these), and every concrete vector in a ``Shared`` part as ``Columns`` of
+    its scalars; the rest as it is. The compiled program then receives each per-rollout component
+    (each shared scalar) as its own argument instead of copying it out of a block in a loop of its
+    own: a quarter fewer fused loops in the default program, a sixth less XLA compilation
+    (benchmarks/bench_compile.py)."""
 
     key = lambda x: jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
 
-    def batched(x):  # (N, k, ...) -> k arrays (N, ...)
-        if _concrete(x) and np.ndim(x) >= 2 and not key(x):
+    def split(x, axes: int):  # (N, k, ...) -> k arrays (N, ...); a shared (k,) -> k scalars
+        if _concrete(x) and (np.ndim(x) >= 2 if axes == 2 else np.ndim(x) == 1) and not key(x):
             host = np.asarray(x)
-            return Columns(host[:, i] for i in range(host.shape[1]))
-        return x
-
-    def shared(x):  # (k,) -> k scalars
-        if _concrete(x) and np.ndim(x) == 1 and not key(x):
-            host = np.asarray(x)
-            return Columns(host[i] for i in range(host.shape[0]))
+            return Columns(host[:, i] if axes == 2 else host[i] for i in range(host.shape[axes - 1]))
         return x
 
     def columns(x):
         if _is_shared(x):
-            return Shared(jax.tree_util.tree_map(shared, x.tree, is_leaf=lambda v: isinstance(v, Columns)))
-        return batched(x)
+            return Shared(jax.tree_util.tree_map(lambda v: split(v, 1), x.tree, is_leaf=lambda v: isinstance(v, Columns)))
+        return split(x, 2) if batched else x
 
     return jax.tree_util.tree_map(columns, tree, is_leaf=lambda x: isinstance(x, (Columns, Shared)))
 
@@ -393,45 +388,36 @@ class jit_by_columns:
     """``jax.jit(fun, static_argnames=...)`` whose array arguments travel as ``as_columns``
     (``lower`` and ``_cache_size`` as jit's; ``fun`` must take ``Columns`` leaves, as
     ``run`` does). Traced arguments (a call under an outer jit or a transformation) pass
-    unchanged, and the program splits them itself. With ``share``, the arguments' common
-    reference is ``Shared`` first (``share_common``); with ``columns=False`` the arrays
-    travel as they are."""
+    unchanged, and the program splits them itself. With ``share``, the parts the arguments'
+    rollouts have in common are ``Shared`` first (``share_common``); with ``columns=False`` only
+    the shared parts travel as columns."""
 
-    def __init__(self, fun=None, static_argnames=(), share: bool = False, columns: bool = True):
-        if fun is None:  # used as @jit_by_columns(share=...)
-            self._settings = (static_argnames, share, columns)
-            return
+    def __init__(self, fun, static_argnames=(), share: bool = False, columns: bool = True):
         self._jitted = jax.jit(fun, static_argnames=static_argnames)
         self._share, self._columns = share, columns
         functools.update_wrapper(self, fun)
 
-    def _arguments(self, args, kwargs):
-        if self._share:
-            args, kwargs = share_common((args, kwargs))
-        return (as_columns(args), as_columns(kwargs)) if self._columns else (args, kwargs)
-
-    def __call__(self, *args, **kwargs):
-        if not hasattr(self, "_jitted"):  # the decorator's second call, with the function
-            static_argnames, share, columns = self._settings
-            return jit_by_columns(args[0], static_argnames, share, columns)
-        args, kwargs = self._arguments(args, kwargs)
-        return self._jitted(*args, **kwargs)
-
-    def lower(self, *args, **kwargs):
-        args, kwargs = self._arguments(args, kwargs)
-        return self._jitted.lower(*args, **kwargs)
-
     def arguments(self, *args, **kwargs) -> tuple:
         """(args, kwargs) as the compiled program takes them: ``self.lower(*args, **kwargs).compile()``
         is called with ``*a, **k`` where ``a, k = self.arguments(*args, **kwargs)``."""
-        return self._arguments(args, kwargs)
+        if self._share:
+            args, kwargs = share_common((args, kwargs))
+        return as_columns(args, self._columns), as_columns(kwargs, self._columns)
+
+    def __call__(self, *args, **kwargs):
+        args, kwargs = self.arguments(*args, **kwargs)
+        return self._jitted(*args, **kwargs)
+
+    def lower(self, *args, **kwargs):
+        args, kwargs = self.arguments(*args, **kwargs)
+        return self._jitted.lower(*args, **kwargs)
 
     def _cache_size(self) -> int:
         return self._jitted._cache_size()
 
 
 # Not by columns: its grid broadcasts each component to the N rollouts in a loop of its own either way.
-@jit_by_columns(share=True, columns=False)
+@functools.partial(jit_by_columns, share=True, columns=False)
 def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
 
@@ -455,7 +441,7 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     return jax.tree_util.tree_map(unflat, metrics), (None if saved is None else jax.tree_util.tree_map(unflat, saved))
 
 
-@jit_by_columns(share=True)
+@functools.partial(jit_by_columns, share=True)
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N (a
     reference common to all of them is ``Shared``: ``share_common``)."""

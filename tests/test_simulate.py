@@ -42,8 +42,9 @@ def _batch(gains, scenarios, seeds):
 
 
 def test_simulate_batch_equals_a_loop_of_rollouts():
-    """Each rollout alone holds its reference once (``simulate.Shared``); the batch, whose two
-    scenarios track different references, holds it per rollout: the same numbers, to the bit."""
+    """Each rollout alone holds its reference, disturbance and gains once (``simulate.Shared``);
+    the batch, of two scenarios and three gain sets, holds them per rollout: the same numbers, to
+    the bit."""
     gains, scenarios = _gain_sets(), _scenarios()
     metrics, trajectory = _batch(gains, scenarios, SEEDS)
     assert metrics["mse_x"].shape == (3, 2, 2)

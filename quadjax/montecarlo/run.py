@@ -56,9 +56,10 @@ def build_job(study: Study, trials: Trials | None = None) -> Job:
             initial_velocity=as_float(trials.initial_velocity[lvl, t]),
         )
         models = jax.tree_util.tree_map(lambda x: jnp.full((n,), x, dtype=float), nominal)
-        # A chunk of one controller's trials (the engine sizes chunks so: Job.group) holds its gains once.
-        one = np.all(c == c[0])
-        chunk_gains = Shared(jax.tree_util.tree_map(lambda x: as_float(x[c[0]]), gains)) if one else jax.tree_util.tree_map(lambda x: as_float(x[c]), gains)
+        if np.all(c == c[0]):  # a chunk of one controller's trials (the engine sizes chunks so: Job.group)
+            chunk_gains = Shared(jax.tree_util.tree_map(lambda x: as_float(x[c[0]]), gains))
+        else:
+            chunk_gains = jax.tree_util.tree_map(lambda x: as_float(x[c]), gains)
         inputs = (chunk_gains, scenario, jnp.asarray(trials.seeds[t]), pick(trials.vehicles), models)
         if with_effects:
             effects = pick(trials.effects)._replace(delay=jnp.asarray(trials.effects.delay[lvl, t], jnp.int32))
