@@ -3,8 +3,8 @@
 Workload (issue 9): N rollouts of the paper's hover from the origin to (1, 0, 0) with
 the IAIBSMC hover gains (Table II) under hover_d6 (``--scenario``; d6 = pulse + step + sine +
 held noise on x over the base of eq. 39, eq. 45; issue 3 measured hover_d1), dt = 1e-3 s, RK4, command filter, measured K, all metrics accumulated in the scan carry, no
-trajectory stored. A rollout-step is one RK4 step of one rollout. The reference, and by default
-the one gain set, are common to the batch, and ``simulate_flat`` holds them once
+trajectory stored. A rollout-step is one RK4 step of one rollout. The reference, the disturbance
+and by default the one gain set are common to the batch, and ``simulate_flat`` holds them once
 (``simulate.Shared``); ``--gains per-rollout`` gives every rollout its own gains, as a sweep does.
 
 Every measurement runs in a fresh worker process (so each reports its own compile time and
@@ -265,7 +265,7 @@ def main(argv=None):
         f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; "
         f"Python {platform.python_version()}, jax {jax.__version__}, NumPy {__import__('numpy').__version__}. "
         f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics, "
-        f"{'one gain set and one reference held once for the batch' if args.gains == 'one' else 'gains per rollout, the reference held once'}. "
+        f"{'the reference, disturbance and one gain set held once for the batch' if args.gains == 'one' else 'gains per rollout, the reference and disturbance held once'}. "
         f"Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
         "",
         table(rows),

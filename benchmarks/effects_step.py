@@ -58,7 +58,11 @@ def main() -> None:
     names = args.variants.split(",")
     n, steps = args.n, args.steps
     batch = lambda tree: broadcast(tree, n)
-    gains, scenario = batch(load_preset("IAIBSMC", "hover")), batch(load_scenario("hover_d6").scenario)
+    one_gain_set, one_scenario = load_preset("IAIBSMC", "hover"), load_scenario("hover_d6").scenario
+    gains, scenario = batch(one_gain_set), batch(one_scenario)
+    # The study's one reference and a chunk's one gain set held once, as montecarlo.run holds them;
+    # its disturbances are drawn per trial, so they stay per rollout.
+    shared = (simulate.Shared(one_gain_set), scenario._replace(reference=simulate.Shared(one_scenario.reference)))
     vehicle = batch(q.PAPER_VEHICLE)
     timing = q.make_timing(dt=1e-3, mse=(0.0, steps * 1e-3), horizon=steps * 1e-3)
     values = fx.no_effects()._replace(
@@ -70,10 +74,7 @@ def main() -> None:
         effects = values if VARIANTS[name].max_delay else values._replace(delay=jnp.asarray(0, jnp.int32))
         call = (gains, scenario, jnp.arange(n), vehicle, vehicle, timing, options) + ((batch(effects),) if VARIANTS[name].active else ())
         if not name.endswith("_per_rollout"):
-            # The study's one reference and a chunk's one gain set held once, as montecarlo.run holds
-            # them; its disturbances are drawn per trial, so they stay per rollout.
-            shared_scenario = scenario._replace(reference=simulate.Shared(load_scenario("hover_d6").scenario.reference))
-            call = (simulate.Shared(load_preset("IAIBSMC", "hover")), shared_scenario) + call[2:]
+            call = shared + call[2:]
         start = time.perf_counter()
         compiled = simulate.simulate_rollouts.lower(*call).compile()
         columns = simulate.as_columns(call)

@@ -58,8 +58,8 @@ class Job:
     make_inputs(indices) returns (gains, scenarios, seeds, vehicles, models), each a pytree whose
     leaves have leading axis len(indices), for the rollouts with those global indices; a sixth
     element, when present, is the per-rollout ``effects.Effects`` passed on to ``simulate_rollouts``.
-    A reference common to the whole job is given once, as ``simulate.Shared`` (the same in every
-    chunk, so that every chunk runs the same program).
+    A part common to the whole job (its reference) is given once, as ``simulate.Shared``, in every
+    chunk, so that every chunk runs the same program (see ``group`` for a part common to a chunk).
     keep: metric names to store (``diverged`` and ``divergence_time`` are always kept).
     identity: a JSON-able description of everything that determines the results (hashed).
     trajectory: optional; maps the chunk's stored trajectory (``TrajectorySample`` with leading

@@ -422,8 +422,8 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
     """All combinations: gains with leading axis G, scenarios with leading axis C, S integer seeds.
 
     Returns (metrics, trajectory): every metric has shape (G, C, S); the trajectory (or None)
-    has leading axes (G, C, S, n_steps // save_every). A reference common to the C scenarios, and
-    a single gain set (G = 1), are held once (``share_common``).
+    has leading axes (G, C, S, n_steps // save_every). A reference or disturbance common to the C
+    scenarios, and a single gain set (G = 1), are held once (``share_common``).
     """
     seeds = jnp.asarray(seeds)
     G = 1 if _is_shared(gains) else jax.tree_util.tree_leaves(gains)[0].shape[0]  # one gain set is held once
@@ -444,7 +444,7 @@ def simulate_batch(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, m
 @functools.partial(jit_by_columns, share=True)
 def simulate_flat(gains: Gains, scenarios: Scenario, seeds, vehicle: Vehicle, model: Vehicle, timing: Timing, options: SimulationOptions):
     """N independent rollouts: gains, scenarios and seeds all with the same leading axis N (a
-    reference common to all of them is ``Shared``: ``share_common``)."""
+    reference, disturbance or gain set common to all of them is held once: ``share_common``)."""
     n = jnp.shape(seeds)[0]
     p = params(gains, scenarios, seeds, broadcast(vehicle, n), broadcast(model, n), broadcast(timing.windows, n), options)
     return run(p, timing.dt, options)
@@ -455,8 +455,9 @@ def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicl
                       effects: fx.Effects | None = None):
     """N independent rollouts with everything per rollout: gains, scenarios, seeds, simulated
     vehicles, the controllers' models and (optionally) the effects' parameters all have the same
-    leading axis N (the engine's unit), except a reference given as ``Shared``, which is used as
-    given: the engine decides once per job, so that every chunk runs the same program."""
+    leading axis N (the engine's unit), except parts given as ``Shared`` (a job's reference, a
+    chunk's one gain set), which are used as given: the engine's jobs decide what to share, so
+    that every chunk runs the same program."""
     n = jnp.shape(seeds)[0]
     return run(params(gains, scenarios, seeds, vehicles, models, broadcast(timing.windows, n), options, effects), timing.dt, options)
 
@@ -474,7 +475,8 @@ def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, 
     """
     one = lambda tree: None if tree is None else broadcast(tree, 1)
     # Its reference, disturbance and gains are shared, as a batch's common ones are (the same numbers).
-    scenario = one(scenario)._replace(reference=Shared(scenario.reference), disturbance=Shared(scenario.disturbance))
+    scenario = Scenario(Shared(scenario.reference), Shared(scenario.disturbance), one(scenario.initial_position),
+                        one(scenario.initial_velocity))
     p = ro.Params(Shared(gains), scenario, jnp.asarray(key)[None], one(vehicle), one(model), one(timing.windows), one(effects))
     if not options.effects.active and effects is not None:
         raise ValueError("effects were given, but options.effects compiles none in (see quadjax.effects.EffectOptions)")
