@@ -211,6 +211,11 @@ def _batch_devices():
     return devices if len(devices) > 1 and jax.process_count() == 1 else None
 
 
+def batch_device_count() -> int:
+    """The devices ``run`` splits a batch over (1 when it runs on one)."""
+    return len(_batch_devices() or [None])
+
+
 def _along(devices, axis: int):
     """Constrain every leaf of a tree to be split over ``devices`` along ``axis``."""
     mesh = Mesh(np.array(devices), ("batch",))

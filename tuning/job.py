@@ -5,7 +5,7 @@ early stopping, atomic checkpoints and resume (the random-search baseline is ``t
 
 One optimiser step (``Problem.value_and_grad``): the loss of ``tuning.loss.batch_loss`` on a
 minibatch of ``seeds.batch`` training seeds and its gradient in u (forward mode: one ``jvp`` per
-tuned parameter, vmapped, the primal computed once; reverse mode: ``grad`` through a scan of
+tuned parameter, laid out as rollouts by ``tuning.gradient``; reverse mode: ``grad`` through a scan of
 ``jax.checkpoint``-ed segments). A step whose loss or gradient is not finite is skipped (the
 parameters and the optimiser state are left as they were) and reported. Every
 ``optimizer.validate_every`` steps the validation loss (all validation seeds) is computed; the
@@ -42,6 +42,7 @@ from quadjax.params import PAPER_VEHICLE
 from quadjax.tree import stack
 
 from tuning.config import OptimizerConfig, TuningConfig
+from tuning.gradient import value_and_jacobian
 from tuning.loss import LossWindows, batch_loss, loss_options, many_losses
 
 CHECKPOINT = "checkpoint.npz"
@@ -65,6 +66,7 @@ class Problem:
         self.scenarios = stack([load_scenario(n).scenario for n in cfg.scenario_names])
         self.windows = LossWindows(jnp.asarray(cfg.mse_windows, dtype=float), jnp.asarray(cfg.max_error_windows, dtype=float))
         self.weights = jnp.asarray(cfg.scenario_weights, dtype=float)
+        self.scenarios_count = len(cfg.scenario_names)
         self.dt = jnp.asarray(cfg.dt, dtype=float)
         self.base = cfg.base_gains
         limited = cfg.rotor_limits is not None
@@ -120,11 +122,12 @@ class Problem:
         f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle, draws)
         if self.cfg.gradient == "reverse":
             return jax.value_and_grad(f, has_aux=True)(u)
-        # Forward mode: one tangent per parameter; the primal does not depend on the tangent, so
-        # under vmap it is computed once.
-        one = lambda t: jax.jvp(f, (u,), (t,), has_aux=True)
-        loss, tangents, per = jax.vmap(one, out_axes=(None, 0, None))(jnp.eye(u.shape[0], dtype=u.dtype))
-        return (loss, per), tangents
+        # Forward mode, the tangents laid out as rollouts (tuning.gradient): f of g copies of u.
+        copies = lambda U: many_losses(jax.vmap(self.gains)(U), self.scenarios, self.windows, self.weights,
+                                       jnp.broadcast_to(seeds, (U.shape[0],) + jnp.shape(seeds)), self.train_vehicle,
+                                       self.model, self.dt, self.grad_options, draws)
+        (loss, per), jacobian = value_and_jacobian(copies, u[None], self.scenarios_count * jnp.shape(seeds)[0])
+        return (loss[0], jax.tree_util.tree_map(lambda x: x[0], per)), jacobian[0]
 
     def _evaluate(self, u, seeds, draws):
         return self._loss(u, seeds, self.eval_options, self.vehicle, draws)

@@ -48,6 +48,7 @@ from quadjax.errors import ConfigError
 from quadjax.io import atomic_write_text
 
 from tuning.config import TuningConfig
+from tuning.gradient import value_and_jacobian
 from tuning.job import CHECKPOINT, Problem, Result, guarded, make_optimizer, make_schedule, write_npz
 from tuning.loss import indexed_rollouts
 from tuning.selection import score_candidates, screen_seeds, select, wilson_upper  # noqa: F401  (re-exported)
@@ -167,12 +168,19 @@ class PopulationProblem:
         self.evaluate = self.problem._with_draws(jax.jit(self._evaluate))
 
     def _losses(self, U, slots: Slots, options, vehicle, draws):
+        """Losses and diverged counts of the members U (K', P) on their slots; K' = g K (g copies of
+        the population, ``tuning.gradient``) flies every slot g times, once per copy."""
         p, cfg = self.problem, self.cfg
+        copies = U.shape[0] // self.K
+        if copies > 1:
+            offset = lambda x: jnp.concatenate([x + c * self.K for c in range(copies)])
+            tile = lambda x: jnp.concatenate([x] * copies)
+            slots = Slots(offset(slots.member), tile(slots.scenario), tile(slots.seeds), tile(slots.mask))
         gains = jax.vmap(lambda u: cfg.spec.to_gains(u, p.base))(U[slots.member])
         per = indexed_rollouts(gains, p.scenarios, p.windows, slots.scenario, slots.seeds, vehicle, p.model, p.dt, options, draws)
-        losses = member_losses(per["objective"], slots.member, slots.scenario, slots.mask, self.K, p.weights,
+        losses = member_losses(per["objective"], slots.member, slots.scenario, slots.mask, U.shape[0], p.weights,
                                cfg.terms.cvar_fraction)
-        diverged = jax.ops.segment_sum((per["diverged"] & slots.mask).astype(jnp.int32), slots.member, self.K)
+        diverged = jax.ops.segment_sum((per["diverged"] & slots.mask).astype(jnp.int32), slots.member, U.shape[0])
         return losses, diverged
 
     def _value_and_grad(self, U, slots: Slots, draws):
@@ -183,11 +191,8 @@ class PopulationProblem:
             total = lambda V: (lambda out: (jnp.sum(out[0]), out))(f(V))
             (_, out), grad = jax.value_and_grad(total, has_aux=True)(U)
             return out, grad
-        P = U.shape[1]
-        tangent = lambda k: jnp.zeros_like(U).at[:, k].set(1.0)
-        one = lambda k: jax.jvp(f, (U,), (tangent(k),), has_aux=True)
-        losses, tangents, diverged = jax.vmap(one, out_axes=(None, 0, None))(jnp.arange(P))
-        return (losses, diverged), tangents.T
+        # Forward mode, the tangents laid out as rollouts (tuning.gradient): f of g copies of U.
+        return value_and_jacobian(f, U, slots.member.shape[0])
 
     def _evaluate(self, U, slots: Slots, draws):
         return self._losses(U, slots, self.problem.eval_options, self.problem.vehicle, draws)
