@@ -2,8 +2,10 @@
 
     .venv/bin/python benchmarks/bench_tuning.py gradient [--steps 30000] [--seeds 4]
         time and peak memory of one forward batch and of one gradient, in forward mode (jvp per
-        parameter) and reverse mode (plain scan, and jax.checkpoint-ed segments); each mode runs
-        in its own process so that its peak RSS is its own, on every core as the tune command.
+        parameter, its tangents laid out as rollouts by tuning.gradient; forward_plain: the plain
+        vmapped jvp, for comparison) and reverse mode (plain scan, and jax.checkpoint-ed
+        segments); each mode runs in its own process so that its peak RSS is its own, on every
+        core as the tune command.
     .venv/bin/python benchmarks/bench_tuning.py job [--config configs/tuning/iaibsmc_hover_d6.toml]
         the tuning job (timed), random search with the same number of rollouts, and the held-out
         comparison against the paper's gains; writes benchmarks/tuning_results.md and .json.
@@ -47,7 +49,11 @@ def _one_mode(args) -> dict:
     cfg = load_tuning(args.config)
     horizon = args.steps * cfg.dt
     windows = tuple((min(w[0], horizon / 2), horizon) for w in cfg.mse_windows) if horizon < cfg.mse_windows[0][1] else cfg.mse_windows
-    gradient = "forward" if args.mode in ("forward_batch", "forward_mode") else "reverse"
+    gradient = "forward" if args.mode in ("forward_batch", "forward_mode", "forward_plain") else "reverse"
+    if args.mode == "forward_plain":  # one copy of the batch, every tangent vmapped over it
+        import tuning.gradient
+
+        tuning.gradient.LANES = 1
     segment = args.segment if args.mode == "reverse_checkpointed" else 0
     cfg = dataclasses.replace(cfg, n_steps=args.steps, horizon=horizon, mse_windows=windows, max_error_windows=windows,
                               gradient=gradient, segment=segment, batch=args.seeds)
@@ -81,7 +87,7 @@ def _one_mode(args) -> dict:
 
 def gradient_cost(args) -> list:
     rows = []
-    for mode in ("forward_batch", "forward_mode", "reverse_checkpointed", "reverse_plain"):
+    for mode in ("forward_batch", "forward_mode", "forward_plain", "reverse_checkpointed", "reverse_plain"):
         if mode == "reverse_plain" and args.steps > args.plain_limit:
             rows.append({"mode": mode, "skipped": f"stores every step; run only up to --plain-limit {args.plain_limit} steps"})
             continue

@@ -14,7 +14,8 @@ K x batch / A of the step's training seeds (the same seeds for every member: com
 numbers), so compute moves to the survivors as the population shrinks while the shapes stay
 fixed. The loss of member k is its scenarios' weighted mean (or CVaR) over its own rollouts
 (``member_losses``); the gradient of every member comes from one forward-mode pass (tangent e_p
-for all members at once: member k's loss depends on its own u only), then one optax update per
+for all members at once: member k's loss depends on its own u only; ``tuning.gradient`` lays the
+tangents out as copies of the population when its slots are few), then one optax update per
 member (vmapped, so a clip_by_global_norm clips each member's own gradient).
 
 Successive halving: every ``optimizer.halving_every`` steps the alive members are scored on
