@@ -41,16 +41,24 @@ _COS = (_f32(-2.605149518331018e-07), _f32(2.476016197761055e-05), _f32(-1.38883
 _ASIN = (_f32(4.2163199048e-2), _f32(2.4181311049e-2), _f32(4.5470025998e-2), _f32(7.4953002686e-2), _f32(1.6666752422e-1))
 
 
+@jax.custom_jvp
 def stored(value, like):
     """``value`` itself, marked for XLA:CPU to compute once and store.
 
     XLA:CPU fuses a cheap elementwise value into every fused loop that reads it, recomputing
-    it there; a value with many readers (a sine, a reference sample) is then evaluated many
-    times per step. A division is one of the operations it will not duplicate, so dividing by
-    one, ``like * 0 + 1`` (exactly 1 for finite ``like``, unknown to the compiler), makes it
-    store the value once instead. The result equals ``value`` bit for bit.
+    it there; a value with many readers (a sine, a reference sample, a sliding surface) is then
+    evaluated many times per step. A division is one of the operations it will not duplicate,
+    so dividing by one, ``like * 0 + 1`` (exactly 1 for finite ``like``, unknown to the
+    compiler), makes it store the value once instead. The result equals ``value`` bit for bit.
+    Its derivative is the value's derivative, stored the same way (it has the same readers).
     """
     return value / (like * 0 + 1)
+
+
+@stored.defjvp
+def _stored_jvp(primals, tangents):
+    value, like = primals
+    return stored(value, like), stored(tangents[0], like)
 
 
 def _is_f32(x) -> bool:

@@ -201,11 +201,13 @@ def control(
         axis_gains = _slice(gains, i)
         z = q[i] - ref_position
         z_dot = q_dot[i] - ref_velocity
-        s = sliding_surface(axis_gains.c_i, axis_gains.lambda_i, z, z_dot, state.error_integral[i])
+        # s and the commanded acceleration each have many readers (the inputs, the integrators,
+        # the estimates): stored once, not recomputed in each (``_trig.stored``; the same bits).
+        s = _trig.stored(sliding_surface(axis_gains.c_i, axis_gains.lambda_i, z, z_dot, state.error_integral[i]), z)
         a = commanded_acceleration(
             axis_gains, z, z_dot, s, state.surface_integral[i], state.disturbance_estimate[i], ref_acceleration
         )
-        return z, s, a
+        return z, s, _trig.stored(a, z)
 
     # Position loops, eqs. (33)-(35).
     position_axes = [axis_law(i, reference.position[i], reference.velocity[i], reference.acceleration[i]) for i in range(3)]
@@ -216,7 +218,7 @@ def control(
     virtual_x, virtual_y = model.mass * accel_x / thrust, model.mass * accel_y / thrust
     tilt_limit = jnp.asarray(options.tilt_limit, accel_x.dtype)
     desired = tuple(
-        jnp.clip(angle, -tilt_limit, tilt_limit)
+        _trig.stored(jnp.clip(angle, -tilt_limit, tilt_limit), angle)  # read by the filter, the loops and the output
         for angle in _desired_angles(virtual_x, virtual_y, reference.position[3])
     )
 

@@ -38,6 +38,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import wind
+from quadjax._trig import stored
 from quadjax.dynamics import PlantState, inputs_from_rotor_speeds_squared, rotor_speeds_squared
 from quadjax.noise import normal_at
 
@@ -222,10 +223,15 @@ def commanded_rotor_speed(vehicle, model, inputs: jnp.ndarray):
 
 
 def measured_plant(plant: PlantState, held: Held) -> PlantState:
-    """What the controller sees at an RK4 stage: the stage's state plus the step's held offset."""
+    """What the controller sees at an RK4 stage: the stage's state plus the step's held offset.
+
+    Stored once per stage (``_trig.stored``, the same bits): left to XLA, each of the control
+    law's fused loops recomputed the sums it reads, about 230 additions a stage where 12 are
+    needed (benchmarks/README.md, session 18)."""
     if held.offset is None:
         return plant
-    return PlantState(plant.position + held.offset[:6], plant.velocity + held.offset[6:])
+    return PlantState(stored(plant.position + held.offset[:6], plant.position),
+                      stored(plant.velocity + held.offset[6:], plant.velocity))
 
 
 def rotor_outputs(effects: Effects, options: EffectOptions, vehicle, model, commanded: jnp.ndarray, speed, held: Held):
