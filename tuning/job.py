@@ -66,7 +66,6 @@ class Problem:
         self.scenarios = stack([load_scenario(n).scenario for n in cfg.scenario_names])
         self.windows = LossWindows(jnp.asarray(cfg.mse_windows, dtype=float), jnp.asarray(cfg.max_error_windows, dtype=float))
         self.weights = jnp.asarray(cfg.scenario_weights, dtype=float)
-        self.scenarios_count = len(cfg.scenario_names)
         self.dt = jnp.asarray(cfg.dt, dtype=float)
         self.base = cfg.base_gains
         limited = cfg.rotor_limits is not None
@@ -119,23 +118,24 @@ class Problem:
 
     def _value_and_grad(self, u, seeds, draws):
         """(loss, per-rollout dict), gradient (P,)."""
-        f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle, draws)
         if self.cfg.gradient == "reverse":
+            f = lambda v: self._loss(v, seeds, self.grad_options, self.train_vehicle, draws)
             return jax.value_and_grad(f, has_aux=True)(u)
-        # Forward mode, the tangents laid out as rollouts (tuning.gradient): f of g copies of u.
-        copies = lambda U: many_losses(jax.vmap(self.gains)(U), self.scenarios, self.windows, self.weights,
-                                       jnp.broadcast_to(seeds, (U.shape[0],) + jnp.shape(seeds)), self.train_vehicle,
-                                       self.model, self.dt, self.grad_options, draws)
-        (loss, per), jacobian = value_and_jacobian(copies, u[None], self.scenarios_count * jnp.shape(seeds)[0])
+        # Forward mode, the tangents laid out as rollouts (tuning.gradient): the losses of g copies of u.
+        copies = lambda U: self._losses(U, jnp.broadcast_to(seeds, (U.shape[0],) + jnp.shape(seeds)), self.grad_options,
+                                        draws, self.dt, self.train_vehicle)
+        (loss, per), jacobian = value_and_jacobian(copies, u[None], self.weights.shape[0] * jnp.shape(seeds)[0])
         return (loss[0], jax.tree_util.tree_map(lambda x: x[0], per)), jacobian[0]
 
     def _evaluate(self, u, seeds, draws):
         return self._loss(u, seeds, self.eval_options, self.vehicle, draws)
 
-    def _losses(self, U, seeds, options, draws, dt):
-        """Losses (K,) and per-rollout dict (K, C, S) of the candidates U (K, P) on their seeds (K, S): one flat batch."""
+    def _losses(self, U, seeds, options, draws, dt, vehicle=None):
+        """Losses (K,) and per-rollout dict (K, C, S) of the candidates U (K, P) on their seeds (K, S): one
+        flat batch, on ``vehicle`` (default: the simulated vehicle with the job's rotor limits)."""
         gains = jax.vmap(self.gains)(U)
-        return many_losses(gains, self.scenarios, self.windows, self.weights, seeds, self.vehicle, self.model, dt, options, draws)
+        vehicle = self.vehicle if vehicle is None else vehicle
+        return many_losses(gains, self.scenarios, self.windows, self.weights, seeds, vehicle, self.model, dt, options, draws)
 
     def _evaluate_many(self, U, seeds, draws):
         return self._losses(U, seeds, self.eval_options, draws, self.dt)
