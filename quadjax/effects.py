@@ -24,9 +24,11 @@ model, no limit is hit, there is no lag and eta = 1 (so 0 % efficiency loss chan
 the bit). Without the rotor chain, the plant takes U directly and k_t, k_d and the rotor limits
 do not enter it. Rotor limits are a property of the simulated vehicle and act only here.
 
-Wind noise and sensor noise are sample-and-hold white noise drawn from the rollout's key
-(``fold_in`` of the hold interval's index, like the disturbance noise): pure functions of (key,
-step), reproducible; the simulator redraws them only when a hold interval starts.
+Wind noise and sensor noise are sample-and-hold white noise, redrawn only when a hold interval
+starts. The wind's is drawn from the rollout's key (``fold_in`` of the hold interval's index,
+like the disturbance noise); the sensors', 12 normals at every step by default, come from a
+stream seeded by the key (``quadjax.noise``: xoshiro128** in the carry, a fraction of the cost).
+Both are pure functions of (key, step): reproducible, and independent of the batch.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ import jax.numpy as jnp
 from quadjax import wind
 from quadjax._trig import stored
 from quadjax.dynamics import PlantState, inputs_from_rotor_speeds_squared, rotor_speeds_squared
-from quadjax.noise import normal_at
+from quadjax import noise
 
 _STREAM = 0x0E44EC75  # separates the effects' noise streams from the disturbance noise of the same key
 
@@ -138,17 +140,17 @@ def wind_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
     return sample / jnp.sqrt(hold * dt)
 
 
-def sensor_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
-    """Standard normal sensor noise over step k, (12,), one sample per hold interval.
+def sensor_stream(key: jax.Array) -> jnp.ndarray:
+    """The sensors' noise stream of a rollout at step 0, (4,) uint32 (``key``: the rollout's key)."""
+    return noise.seed(jax.random.fold_in(effects_key(key), 1))
 
-    Drawn every step by default, so its cost is part of every step. JAX's default threefry
-    scheme (``jax_threefry_partitionable``) spends one threefry hash per 32-bit word; its
-    original scheme, used here, gets two words from each hash (6 hashes for the 12 normals
-    instead of 12), which halves the draw's cost (benchmarks/README.md). Same distribution, same
-    key; only which bits make up which sample differ from the default scheme. Drawn through
-    ``noise.normal_at``, whose batches vectorise over the rollouts (same bits).
-    """
-    return normal_at(jax.random.fold_in(key, 1), step // hold, (12,), jnp.result_type(dt))
+
+def sensor_noise(stream: jnp.ndarray, dtype) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(the stream advanced, the next sample of standard normal sensor noise, (12,)).
+
+    One sample per hold interval: the simulator draws when an interval starts and holds the
+    sample over it (``EffectOptions.sensor_hold``)."""
+    return noise.normals(stream, 12, dtype)
 
 
 def effects_key(key: jax.Array) -> jax.Array:
@@ -190,13 +192,13 @@ def measure(buffer, true_state: jnp.ndarray, delay):
     return jnp.concatenate([true_state, buffer[:-12]]), delayed
 
 
-def prepare_step(effects: Effects, options: EffectOptions, noise, plant: PlantState, buffer, step, dt):
+def prepare_step(effects: Effects, options: EffectOptions, samples, plant: PlantState, buffer, step, dt):
     """Everything held over step k: (Held, new buffer).
 
-    noise: (wind noise (3,) or None, sensor noise (12,) or None) of this step (``wind_noise``,
+    samples: (wind noise (3,) or None, sensor noise (12,) or None) of this step (``wind_noise``,
     ``sensor_noise``; the simulator holds them in its carry and redraws them when due).
     """
-    wind_sample, sensor_sample = noise
+    wind_sample, sensor_sample = samples
     offset = None
     if options.sensors:
         true_state = _plant_vector(plant)
@@ -267,8 +269,6 @@ def init_state(effects: Effects, options: EffectOptions, key: jax.Array, vehicle
     return EffectState(wind_state, rotor)
 
 
-def draw_noise(key: jax.Array, step, dt, options: EffectOptions):
-    """(wind noise (3,) or None, sensor noise (12,) or None) of step k (``key``: the rollout's key)."""
-    key = effects_key(key)
-    return (wind_noise(key, step, dt, options.wind_hold) if options.wind else None,
-            sensor_noise(key, step, dt, options.sensor_hold) if options.sensors else None)
+def draw_wind_noise(key: jax.Array, step, dt, options: EffectOptions) -> jnp.ndarray:
+    """The wind's noise (3,) of step k (``key``: the rollout's key)."""
+    return wind_noise(effects_key(key), step, dt, options.wind_hold)

@@ -1,106 +1,77 @@
-"""The sensors' random draws: standard normal samples indexed by (key, index), fast under vmap.
+"""The sensors' random stream: one xoshiro128** generator per rollout, normals by Box-Muller.
 
-``normal_at(key, index, shape)`` is, bit for bit, ``jax.random.normal(jax.random.fold_in(key,
-index), shape)`` under JAX's original threefry scheme (``jax.threefry_partitionable(False)``,
-which gets two 32-bit words from each hash: 6 hashes for 12 normals instead of 12). It is a pure
-function of the rollout's key and a counter (a step, a hold interval), so a rollout's noise does
-not depend on its batch; it differs from that expression only in how it is batched.
+The sensors draw 12 standard normals at every step of every rollout, and a draw of counter-based
+noise (``jax.random.normal(fold_in(key, step))``, JAX's threefry) cost about 0.4 x the nominal
+step: 7 threefry hashes of 20 rounds and 12 inverse error functions per step (benchmarks/README.md,
+session 19). A stream costs a fraction of that: the generator's 128-bit state is part of the
+rollout's carry and advances once per 32-bit word, and each pair of uniforms becomes two normals.
 
-Under ``vmap`` JAX computes the expression with the batch as the leading axis: every array of
-the draw is (N, shape), with a minor axis of 12 words, and XLA's CPU loops over such arrays do
-not vectorise well (over an (N, 12) block LLVM's cost model rejects the 12-trip inner loop, and
-``erf_inv`` then costs 20 ns a sample instead of 2.4), while each of the simulator's readers of
-the sample's 12 columns strides through it. Here a batch is drawn with the batch as the minor
-axis, (shape, N): the same threefry hashes on the same counters, the same conversion to a
-uniform float and the same ``erf_inv``, in loops that vectorise over N. The sensors' 12 normals
-a step, read column by column as the simulator reads them, cost 90-94 us a step for N = 1,024
-instead of 136-146, and the default study's effects step about 5 % less (benchmarks/README.md,
-session 16). Float32 only: a batch of any other dtype takes JAX's own path.
+- Generator: xoshiro128** 1.1 (Blackman and Vigna, "Scrambled linear pseudorandom number
+  generators", ACM TOMS 2021; prng.di.unimi.it), their all-purpose 32-bit generator: period
+  2^128 - 1, passes BigCrush and PractRand, and uses only 32-bit shifts, xors, rotations and
+  multiplications, which vectorise over the rollouts. ``tests/test_noise.py`` checks it against
+  the authors' reference outputs.
+- Seed: 128 random bits of the rollout's key (threefry, ``jax.random.bits``): streams of
+  different keys are independent draws of the state, so a rollout's noise depends on its key
+  alone, not on its batch, chunk or device.
+- Normals: Box-Muller, (r cos a, r sin a) with r = sqrt(-2 ln u1), a = 2 pi u2, from uniforms
+  u = (24 random bits + 1/2) / 2^24 in (0, 1): exact in float32, never 0 or 1, so |z| <= 5.9.
 
-Only the sensor noise, drawn at every step, uses it. For the disturbance noise, drawn once per
-10-step hold, the same rule measured 2 % slower on the nominal step, so that one (and the wind's)
-stays ``jax.random.normal``.
+The noise of step k is a pure function of (key, k) still, computed by running the stream
+forward; the simulator draws it only when a hold interval starts (``effects.EffectOptions.sensor_hold``).
 """
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
-from jax import custom_batching
-from jax.extend.random import threefry2x32_p
+
+from quadjax import _trig
+
+STATE_WORDS = 4
+"""32-bit words of a generator's state."""
 
 
-def _reference(key_data, index, shape, dtype):
-    """jax.random.normal(fold_in(key, index), shape, dtype) under the original threefry scheme."""
-    key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
-    with jax.threefry_partitionable(False):
-        return jax.random.normal(jax.random.fold_in(key, index), shape, dtype)
+def _rotate_left(x, bits: int):
+    return (x << jnp.uint32(bits)) | (x >> jnp.uint32(32 - bits))
 
 
-def _hash(k1, k2, x1, x2):
-    """Threefry-2x32 of counters (x1, x2) under key (k1, k2), elementwise over broadcast shapes.
-
-    JAX's own primitive: its CPU lowering is a rolled loop whose result XLA stores once. Written
-    out in jnp operations instead (same bits), XLA fused the 20 rounds into each of the draw's
-    readers and the sensors' step cost 1.5 x as much (benchmarks/README.md, session 16)."""
-    args = (k1, k2, x1, x2)
-    # One shape for all four, also under an enclosing vmap (its CPU lowering needs equal shapes):
-    # a zero that depends on every argument is batched wherever any of them is.
-    zero = sum(a & jnp.uint32(0) for a in args)
-    return threefry2x32_p.bind(*(a + zero for a in args))
+def seed(key: jax.Array) -> jnp.ndarray:
+    """A generator's state from a key: (4,) uint32 (never all zero: xoshiro's one fixed point)."""
+    state = jax.random.bits(key, (STATE_WORDS,), jnp.uint32)
+    return state.at[0].set(jnp.where(jnp.all(state == 0), jnp.uint32(1), state[0]))
 
 
-def _normal_minor(key_data, index, shape):
-    """The batched draw: key_data (N, 2) uint32, index (N,) -> (N, *shape) float32."""
-    k1, k2 = key_data[:, 0], key_data[:, 1]
-    f1, f2 = _hash(k1, k2, jnp.zeros_like(k1), index.astype(jnp.uint32))  # fold_in: counter (0, index)
-    # random_bits: counters 0..size-1 (padded with a 0 when odd), split into two halves, hashed in
-    # pairs; the words are the first outputs of the pairs, then the second ones.
-    size = math.prod(shape)
-    half = (size + 1) // 2
-    counts = np.concatenate([np.arange(size, dtype=np.uint32), np.zeros(size % 2, np.uint32)])
-    y1, y2 = _hash(f1[None, :], f2[None, :], jnp.asarray(counts[:half, None]), jnp.asarray(counts[half:, None]))
-    bits = jnp.concatenate([y1, y2], axis=0)[:size]
-    # jax.random.uniform(lo, 1): 23 random mantissa bits of a float in [1, 2), shifted and scaled;
-    # then jax.random.normal's sqrt(2) erfinv(u).
-    lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
-    one = jnp.asarray(np.float32(1.0).view(np.uint32))
-    floats = jax.lax.bitcast_convert_type((bits >> 9) | one, jnp.float32) - jnp.float32(1.0)
-    span = jnp.float32(1.0) - jnp.asarray(lo)
-    uniform = jax.lax.max(jnp.asarray(lo), floats * span + jnp.asarray(lo))
-    normal = jnp.asarray(np.sqrt(2), jnp.float32) * jax.lax.erf_inv(uniform)
-    return jnp.moveaxis(normal, 0, -1).reshape((-1,) + tuple(shape))
+def next_words(state: jnp.ndarray, count: int) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(the state advanced by ``count`` steps, the ``count`` uint32 outputs): xoshiro128** 1.1."""
+    s0, s1, s2, s3 = state[0], state[1], state[2], state[3]
+    words = []
+    for _ in range(count):
+        words.append(_rotate_left(s1 * jnp.uint32(5), 7) * jnp.uint32(9))
+        t = s1 << jnp.uint32(9)
+        s2 = s2 ^ s0
+        s3 = s3 ^ s1
+        s1 = s1 ^ s2
+        s0 = s0 ^ s3
+        s2 = s2 ^ t
+        s3 = _rotate_left(s3, 11)
+    return jnp.stack([s0, s1, s2, s3]), jnp.stack(words)
 
 
-def normal_at(key: jax.Array, index, shape: tuple, dtype=None) -> jnp.ndarray:
-    """``jax.random.normal(jax.random.fold_in(key, index), shape, dtype)`` bit for bit, under
-    JAX's original threefry scheme (see the module docstring).
+def uniform(words: jnp.ndarray, dtype) -> jnp.ndarray:
+    """Uniforms in (0, 1) from uint32 words: (the top 24 bits + 1/2) / 2^24, exact in float32."""
+    return ((words >> jnp.uint32(8)).astype(dtype) + 0.5) * (2.0**-24)
 
-    key: a threefry ``jax.random.key``; index: an integer scalar (a step, a hold interval)."""
+
+def normals(state: jnp.ndarray, count: int, dtype=None) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(the advanced state, ``count`` standard normals): Box-Muller on ``count`` words (even ``count``)."""
+    if count % 2:
+        raise ValueError(f"count must be even (Box-Muller gives pairs), got {count}")
     dtype = jnp.dtype(dtype if dtype is not None else jnp.result_type(float))
-    return _draw(tuple(shape), dtype)(jax.random.key_data(key), jnp.asarray(index, jnp.int32))
-
-
-@functools.cache
-def _draw(shape, dtype):
-    """The custom-batched draw of one (shape, dtype), built once."""
-
-    @custom_batching.custom_vmap
-    def draw(key_data, index):
-        return _reference(key_data, index, shape, dtype)
-
-    @draw.def_vmap
-    def batched(axis_size, in_batched, key_data, index):
-        key_batched, index_batched = in_batched
-        if dtype != jnp.float32:
-            axes = (0 if key_batched else None, 0 if index_batched else None)
-            return jax.vmap(lambda k, i: _reference(k, i, shape, dtype), in_axes=axes)(key_data, index), True
-        key_data = key_data if key_batched else jnp.broadcast_to(key_data, (axis_size, 2))
-        index = index if index_batched else jnp.broadcast_to(index, (axis_size,))
-        return _normal_minor(key_data, index, shape), True
-
-    return draw
+    state, words = next_words(state, count)
+    u = uniform(words, dtype)
+    radius = jnp.sqrt(-2.0 * jnp.log(u[: count // 2]))
+    sin_a, cos_a = _trig.sincos(jnp.asarray(2.0 * math.pi, dtype) * (u[count // 2 :] - 0.5))  # a in (-pi, pi)
+    return state, jnp.concatenate([radius * cos_a, radius * sin_a])

@@ -153,8 +153,10 @@ class Carry(NamedTuple):
     """What one rollout carries from step to step (the step counter is the scan's own).
 
     ``noise`` is the sample-and-hold w(t) of the current step (redrawn only when it can change);
-    ``effects_noise`` the effects' held (wind (3,), sensor (12,)) noise; ``measurements`` the
-    sensors' delay line of past true states (``effects.init_buffer``; None without a delay).
+    ``effects_noise`` the effects' held (wind (3,), sensor (12,)) noise; ``sensor_stream`` the
+    generator the sensor noise is drawn from (``effects.sensor_stream``, (4,) uint32; None
+    without sensors); ``measurements`` the sensors' delay line of past true states
+    (``effects.init_buffer``; None without a delay).
     """
 
     state: ClosedLoopState
@@ -164,6 +166,7 @@ class Carry(NamedTuple):
     noise: jnp.ndarray
     effects_noise: tuple = (None, None)
     measurements: jnp.ndarray | None = None
+    sensor_stream: jnp.ndarray | None = None
 
 
 def accumulator(options: SimulationOptions):
@@ -194,7 +197,8 @@ def init(p: Params, dt, options: SimulationOptions) -> Carry:
     metrics = accumulator(options).init(sample0, p.windows, dt)
     held = (jnp.zeros(3, dtype) if e.wind else None, jnp.zeros(12, dtype) if e.sensors else None)
     buffer = fx.init_buffer(e, state0.plant)
-    return Carry(state0, metrics, jnp.zeros((), bool), jnp.zeros((), dtype), jnp.zeros(6, dtype), held, buffer)
+    stream = fx.sensor_stream(p.key) if e.sensors else None
+    return Carry(state0, metrics, jnp.zeros((), bool), jnp.zeros((), dtype), jnp.zeros(6, dtype), held, buffer, stream)
 
 
 def draw_noise(p: Params, step, dt) -> jnp.ndarray:
@@ -202,9 +206,9 @@ def draw_noise(p: Params, step, dt) -> jnp.ndarray:
     return white_noise(p.key, step, dt, p.scenario.disturbance.noise_hold)
 
 
-def draw_effects_noise(p: Params, step, dt, options: SimulationOptions) -> tuple:
-    """The effects' (wind (3,) or None, sensor (12,) or None) noise of step k."""
-    return fx.draw_noise(p.key, step, dt, options.effects)
+def draw_wind_noise(p: Params, step, dt, options: SimulationOptions) -> jnp.ndarray:
+    """The wind's noise (3,) of step k."""
+    return fx.draw_wind_noise(p.key, step, dt, options.effects)
 
 
 def step_inputs(carry: Carry, step, p: Params, dt, options: SimulationOptions):

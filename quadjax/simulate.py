@@ -273,6 +273,12 @@ def run(p: ro.Params, dt, options: SimulationOptions):
     return jax.tree_util.tree_map(unchunk, metrics), (None if saved is None else jax.tree_util.tree_map(unchunk, saved))
 
 
+_PACKED = ("state", "measurements")
+"""The parts of the carry that cross steps packed (``integrate.packing``): the state and the
+sensors' delay line. Left split, the line's shift by one sample was 72 copies and small fused
+loops a step, 0.09 x the nominal step (benchmarks/README.md, session 19)."""
+
+
 def _chunk(p: ro.Params, dt, options: SimulationOptions):
     """N rollouts in one scan over time (see the module docstring)."""
     columns = jax.vmap(_split, in_axes=(_in_axes(p),), out_axes=_in_axes(p))(p)  # computed once, before the loop
@@ -287,25 +293,30 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     period = jnp.where(jnp.min(periods) == jnp.max(periods), jnp.min(periods), 1)
     noisy = jnp.any(_over_batch(lambda d: has_noise(_unshared(_join(d))), disturbances))
     draw = _columnwise(lambda q, k: ro.draw_noise(q, k, dt), shared=1)
-    draw_effects = _columnwise(lambda q, k: ro.draw_effects_noise(q, k, dt, options), shared=1)
+    draw_wind = _columnwise(lambda q, k: ro.draw_wind_noise(q, k, dt, options), shared=1)
+    draw_sensors = _columnwise(lambda stream: fx.sensor_noise(stream, jnp.result_type(dt)))
+    when_due = lambda k, hold, fresh, held: fresh() if hold == 1 else jax.lax.cond(k % hold == 0, fresh, lambda: held)
 
     def refresh(carry, k):
         carry = carry._replace(noise=jax.lax.cond(noisy & (k % period == 0), lambda: draw(columns, k), lambda: carry.noise))
         e = options.effects
-        parts = list(carry.effects_noise)
-        for i, (on, hold) in enumerate(((e.wind, e.wind_hold), (e.sensors, e.sensor_hold))):
-            if on:
-                fresh = lambda i=i: draw_effects(columns, k)[i]
-                parts[i] = fresh() if hold == 1 else jax.lax.cond(k % hold == 0, fresh, lambda i=i: carry.effects_noise[i])
-        return carry._replace(effects_noise=tuple(parts))
+        if e.wind:
+            wind = when_due(k, e.wind_hold, lambda: draw_wind(columns, k), carry.effects_noise[0])
+            carry = carry._replace(effects_noise=(wind, carry.effects_noise[1]))
+        if e.sensors:
+            stream, sample = when_due(k, e.sensor_hold, lambda: draw_sensors(carry.sensor_stream),
+                                      (carry.sensor_stream, carry.effects_noise[1]))
+            carry = carry._replace(effects_noise=(carry.effects_noise[0], sample), sensor_stream=stream)
+        return carry
 
-    # The state crosses steps packed as the integrator packs it (a few (8, N) arrays): the
-    # update that keeps or replaces it then runs as a few fused loops, in place, instead of one
-    # per component plus a copy. (Packing the metrics as well measured slightly slower.)
+    # The state and the delay line cross steps packed as the integrator packs the state (a few
+    # (8, N) arrays, ``_PACKED``): the update that keeps or replaces them then runs as a few fused
+    # loops, in place, instead of one per component plus a copy. (Packing the metrics as well
+    # measured slightly slower, and the sensors' stream and held noise 7 x slower.)
     carry0 = _columnwise(lambda q: ro.init(q, dt, options))(columns)
-    pack_state, unpack_state = packing(carry0.state)
-    pack = lambda c: c._replace(state=pack_state(c.state))
-    unpack = lambda c: c._replace(state=unpack_state(c.state))
+    packings = {name: packing(getattr(carry0, name)) for name in _PACKED}
+    pack = lambda c: c._replace(**{name: packings[name][0](getattr(c, name)) for name in _PACKED})
+    unpack = lambda c: c._replace(**{name: packings[name][1](getattr(c, name)) for name in _PACKED})
     step_inputs = _columnwise(lambda c, q, k: ro.step_inputs(c, k, q, dt, options), shared=1)
     # The carry stays split; the trajectory sample is stored as documented, (N, ...) per leaf.
     finish = _columnwise(lambda c, q, y, out, d, k: ro.finish_step(c, k, q, dt, options, y, out, d), shared=1,

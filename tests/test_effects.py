@@ -121,11 +121,17 @@ def test_delay_line_delays_by_exactly_k_steps(delay):
 
 @pytest.mark.parametrize("hold", [1, 10])
 def test_sensor_noise_is_white_standard_normal_and_held(hold):
-    # 6,000 steps x 12 channels of one key: mean 0, variance 1, no lag-1 or cross-channel
+    # 6,000 steps x 12 channels of one rollout, drawn as the simulator draws them (the stream,
+    # a new sample when a hold interval starts): mean 0, variance 1, no lag-1 or cross-channel
     # correlation between hold intervals (each within about 4 sigma of its sampling spread), and
     # the sample is constant over a hold interval.
-    steps = jnp.arange(6000)
-    noise = np.asarray(jax.vmap(lambda k: fx.sensor_noise(jax.random.key(3), k, jnp.asarray(1e-3), hold))(steps))
+    def step(carry, k):
+        stream, held = carry
+        stream, held = jax.lax.cond(k % hold == 0, lambda: fx.sensor_noise(stream, jnp.float32), lambda: (stream, held))
+        return (stream, held), held
+
+    _, noise = jax.lax.scan(step, (fx.sensor_stream(jax.random.key(3)), jnp.zeros(12)), jnp.arange(6000))
+    noise = np.asarray(noise)
     held = noise[::hold]
     n = held.size
     assert abs(held.mean()) < 4 / np.sqrt(n) and abs(held.var() - 1) < 4 * np.sqrt(2 / n)
@@ -144,8 +150,8 @@ def test_controller_sees_the_delayed_sample_and_the_true_state_at_zero_delay():
         seen = []
         for k in range(30):
             plant = PlantState(signal[k, :6], signal[k, 6:])
-            noise = fx.draw_noise(jax.random.key(0), jnp.asarray(k), jnp.asarray(1e-3), options)  # drawn, times std 0
-            held, buffer = fx.prepare_step(effects, options, noise, plant, buffer, jnp.asarray(k), jnp.asarray(1e-3))
+            sample = fx.sensor_noise(fx.sensor_stream(jax.random.key(k)), jnp.float32)[1]  # drawn, times std 0
+            held, buffer = fx.prepare_step(effects, options, (None, sample), plant, buffer, jnp.asarray(k), jnp.asarray(1e-3))
             m = fx.measured_plant(plant, held)
             seen.append(np.concatenate([m.position, m.velocity]))
             if delay == 0:  # exactly the true state, also at an RK4 stage between samples
