@@ -276,7 +276,7 @@ def run(p: ro.Params, dt, options: SimulationOptions):
 _PACKED = ("state", "measurements")
 """The parts of the carry that cross steps packed (``integrate.packing``): the state and the
 sensors' delay line. Left split, the line's shift by one sample was 72 copies and small fused
-loops a step, 0.09 x the nominal step (benchmarks/README.md, session 19)."""
+loops a step, about 0.1 x the nominal step (benchmarks/README.md, session 19)."""
 
 
 def _chunk(p: ro.Params, dt, options: SimulationOptions):
