@@ -267,8 +267,3 @@ def init_state(effects: Effects, options: EffectOptions, key: jax.Array, vehicle
     if options.motor_lag:
         rotor = jnp.sqrt(jnp.maximum(commanded_rotor_speed(vehicle, model, first_inputs)[1], 0.0)).astype(dtype)
     return EffectState(wind_state, rotor)
-
-
-def draw_wind_noise(key: jax.Array, step, dt, options: EffectOptions) -> jnp.ndarray:
-    """The wind's noise (3,) of step k (``key``: the rollout's key)."""
-    return wind_noise(effects_key(key), step, dt, options.wind_hold)

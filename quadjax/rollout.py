@@ -208,7 +208,7 @@ def draw_noise(p: Params, step, dt) -> jnp.ndarray:
 
 def draw_wind_noise(p: Params, step, dt, options: SimulationOptions) -> jnp.ndarray:
     """The wind's noise (3,) of step k."""
-    return fx.draw_wind_noise(p.key, step, dt, options.effects)
+    return fx.wind_noise(fx.effects_key(p.key), step, dt, options.effects.wind_hold)
 
 
 def step_inputs(carry: Carry, step, p: Params, dt, options: SimulationOptions):
