@@ -5,11 +5,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from quadjax import effects as fx
-from quadjax import wind
 from quadjax.control import ControllerOptions, ControllerState, ControlOutput, Gains, control, init_controller
 from quadjax.disturbances import Disturbance
 from quadjax.dynamics import PlantState, plant_derivative
@@ -69,7 +67,7 @@ def closed_loop_derivative(
     sample = reference_at(reference, t)
     total = disturbance
     if effect_options.wind:
-        accel = fx.wind_acceleration(effects, state.effects.wind, plant_vehicle, state.plant.velocity)
+        accel = fx.wind_acceleration(held.wind, t, state.plant.velocity)
         total = disturbance + jnp.concatenate([accel, jnp.zeros(3, accel.dtype)])
     seen = fx.measured_plant(state.plant, held) if effect_options.sensors else state.plant
     out = control(model, gains, options, seen, state.controller, sample, total)
@@ -80,8 +78,7 @@ def closed_loop_derivative(
     plant_rate = plant_derivative(plant_vehicle, state.plant, applied, total)
     effects_rate = None
     if effect_options.active:
-        wind_rate = wind.filter_derivative(state.effects.wind, held.wind_noise, effects.wind_time) if effect_options.wind else None
-        effects_rate = fx.EffectState(wind_rate, rotor_rate)
+        effects_rate = fx.EffectState(rotor_rate)
     return ClosedLoopState(plant_rate, out.state_derivative, effects_rate), LoopOutput(out, applied, sample)
 
 
@@ -92,11 +89,10 @@ def initial_state(
     scenario: Scenario,
     effects: fx.Effects | None = None,
     effect_options: fx.EffectOptions = NO_EFFECTS,
-    key: jax.Array | None = None,
     plant_vehicle: Vehicle | None = None,
 ) -> ClosedLoopState:
     """Plant at the scenario's initial state, controller initialised against the reference at t = 0,
-    and, with effects compiled in, their states (``effects.init_state``; ``key``: the rollout's key)."""
+    and, with effects compiled in, their integrated states (``effects.init_state``)."""
     dtype = jnp.result_type(float)
     plant = PlantState(jnp.asarray(scenario.initial_position, dtype), jnp.asarray(scenario.initial_velocity, dtype))
     sample = reference_at(scenario.reference, jnp.zeros((), dtype))
@@ -105,4 +101,4 @@ def initial_state(
         return ClosedLoopState(plant, controller)
     first = control(model, gains, options, plant, controller, sample, jnp.zeros(6, dtype)).inputs
     vehicle = model if plant_vehicle is None else plant_vehicle
-    return ClosedLoopState(plant, controller, fx.init_state(effects, effect_options, key, vehicle, model, first, dtype))
+    return ClosedLoopState(plant, controller, fx.init_state(effects, effect_options, vehicle, model, first, dtype))

@@ -8,6 +8,10 @@ the models of this module:
 
     wind      v_air = v_mean + R(heading) sigma * H(s) w      Dryden filters, ``quadjax.wind``
               a_wind = c_drag (v_air - v) / m                 a force F = c_drag (v_air - v) on x, y, z
+              the filters are solved exactly over each step (``wind.propagate``: linear, with
+              the noise held), at its start, midpoint and end; over the step the drag sees the
+              quadratic in t through these three values of v_air (``WindOverStep``), which at the
+              RK4 nodes is v_air itself, so RK4 integrates the plant against the exact gust
     sensors   the controller sees x(t) + [x_(k-d) + n_k - x_k] over step k: the true state delayed
               by d steps (a delay line in the scan carry) plus noise n_k, the offset held over the
               step; with d = 0 and n = 0 the offset is exactly zero, so it sees the true state bit
@@ -51,7 +55,8 @@ _STREAM = 0x0E44EC75  # separates the effects' noise streams from the disturbanc
 class EffectOptions:
     """Which effects are compiled in (static: a change recompiles). All off: the paper's model.
 
-    wind: Dryden turbulence and mean wind acting through drag (adds five filter states).
+    wind: Dryden turbulence and mean wind acting through drag (adds five filter states to the
+        carry, propagated exactly from step to step).
     rotors: the rotor-level chain of eq. (2): mixer, the vehicle's speed limits, per-rotor
         efficiency, true k_t, k_d.
     motor_lag: first-order motor lag (adds four rotor-speed states; implies ``rotors``).
@@ -119,16 +124,28 @@ def no_effects() -> Effects:
 
 
 class EffectState(NamedTuple):
-    """The effects' part of the integrated state (None where an effect is not compiled in)."""
+    """The effects' part of the integrated state (None where an effect is not compiled in).
 
-    wind: jnp.ndarray | None  # (5,) unit-intensity Dryden filter states
+    The wind's filter states are not integrated: they are solved exactly and cross steps in the
+    carry (``rollout.Carry.wind_filter``)."""
+
     rotor_speed: jnp.ndarray | None  # (4,) Omega_1..Omega_4, rad/s
+
+
+class WindOverStep(NamedTuple):
+    """The wind's drag acceleration c_drag v_air(t) / m over step k, as the quadratic
+    p0 + s p1 + s^2 p2 in s = (t - t_k) / dt through its exact values at s = 0, 1/2 and 1."""
+
+    start: jnp.ndarray  # () t_k, s
+    per_second: jnp.ndarray  # () 1 / dt, 1/s
+    coefficients: jnp.ndarray  # (3, 3) rows p0, p1, p2 over (x, y, z), m/s^2
+    gain: jnp.ndarray  # () c_drag / m, 1/s
 
 
 class Held(NamedTuple):
     """What the effects hold constant over one integration step."""
 
-    wind_noise: jnp.ndarray | None  # (3,) unit-intensity white noise sample, 1/sqrt(s)
+    wind: WindOverStep | None  # the drag of the air over the step
     offset: jnp.ndarray | None  # (12,) measured minus true plant state at the step start
     efficiency: jnp.ndarray | None  # (4,) rotor efficiencies in force over the step
 
@@ -192,13 +209,18 @@ def measure(buffer, true_state: jnp.ndarray, delay):
     return jnp.concatenate([true_state, buffer[:-12]]), delayed
 
 
-def prepare_step(effects: Effects, options: EffectOptions, samples, plant: PlantState, buffer, step, dt):
-    """Everything held over step k: (Held, new buffer).
+def prepare_step(effects: Effects, options: EffectOptions, samples, plant: PlantState, buffer, wind_filter, vehicle, step, dt):
+    """Everything held over step k: (Held, new buffer, the wind's filter states at step k + 1).
 
     samples: (wind noise (3,) or None, sensor noise (12,) or None) of this step (``wind_noise``,
-    ``sensor_noise``; the simulator holds them in its carry and redraws them when due).
+    ``sensor_noise``; the simulator holds them in its carry and redraws them when due);
+    wind_filter: the five filter states at t_k (``init_wind``), or None without wind; vehicle:
+    the simulated one (its mass).
     """
     wind_sample, sensor_sample = samples
+    wind_step = None
+    if options.wind:
+        wind_step, wind_filter = wind_over_step(effects, wind_filter, wind_sample, vehicle, step, dt)
     offset = None
     if options.sensors:
         true_state = _plant_vector(plant)
@@ -207,14 +229,31 @@ def prepare_step(effects: Effects, options: EffectOptions, samples, plant: Plant
     efficiency = None
     if options.rotor_chain:
         efficiency = jnp.where(step * dt >= effects.fault_time, effects.rotor_efficiency, jnp.ones_like(effects.rotor_efficiency))
-    return Held(wind_sample if options.wind else None, offset, efficiency), buffer
+    return Held(wind_step, offset, efficiency), buffer, wind_filter
 
 
-def wind_acceleration(effects: Effects, filter_state: jnp.ndarray, vehicle, velocity: jnp.ndarray) -> jnp.ndarray:
-    """c_drag (v_air - v) / m on (x, y, z): (3,), m/s^2, with v_air the mean wind plus the gust."""
+def air_velocity(effects: Effects, filter_state: jnp.ndarray) -> jnp.ndarray:
+    """v_air, the mean wind plus the gust of the filter states, in world axes (x, y, z): (3,), m/s."""
     gust = effects.wind_sigma * wind.filter_output(filter_state, effects.wind_time)
-    air = effects.wind_mean + wind.gust_in_world(gust, effects.wind_heading)
-    return effects.drag / vehicle.mass * (air - velocity[:3])
+    return effects.wind_mean + wind.gust_in_world(gust, effects.wind_heading)
+
+
+def wind_over_step(effects: Effects, filter_state: jnp.ndarray, noise: jnp.ndarray, vehicle, step, dt):
+    """(the drag over step k, ``WindOverStep``; the filter states at t_k + dt): the filters are
+    ``wind.propagate``d exactly to the step's midpoint and end with the step's held noise."""
+    half = wind.propagate(filter_state, noise, effects.wind_time, 0.5 * dt)
+    end = wind.propagate(filter_state, noise, effects.wind_time, dt)
+    gain = effects.drag / vehicle.mass
+    a0, a_half, a1 = (gain * air_velocity(effects, x) for x in (filter_state, half, end))
+    coefficients = jnp.stack([a0, 4.0 * a_half - 3.0 * a0 - a1, 2.0 * (a0 + a1) - 4.0 * a_half])
+    return WindOverStep(step * dt, 1.0 / dt, coefficients, gain), end
+
+
+def wind_acceleration(held: WindOverStep, t, velocity: jnp.ndarray) -> jnp.ndarray:
+    """c_drag (v_air(t) - v) / m on (x, y, z) at time t in the step: (3,), m/s^2."""
+    s = (t - held.start) * held.per_second
+    p0, p1, p2 = held.coefficients
+    return p0 + s * (p1 + s * p2) - held.gain * velocity[:3]
 
 
 def commanded_rotor_speed(vehicle, model, inputs: jnp.ndarray):
@@ -258,12 +297,16 @@ def rotor_outputs(effects: Effects, options: EffectOptions, vehicle, model, comm
     return commanded + (delivered - asked), rate
 
 
-def init_state(effects: Effects, options: EffectOptions, key: jax.Array, vehicle, model, first_inputs: jnp.ndarray, dtype) -> EffectState:
-    """Effect states at t = 0 (``key``: the rollout's key): Dryden filters drawn from their
-    stationary distribution (so the gust is stationary from the start), motors at the speeds of
-    the first command (like the command filter, NOTES.md section 4: no start-up spike)."""
-    wind_state = wind.stationary_state(jax.random.fold_in(key, _STREAM + 1), effects.wind_time, dtype) if options.wind else None
+def init_state(effects: Effects, options: EffectOptions, vehicle, model, first_inputs: jnp.ndarray, dtype) -> EffectState:
+    """Integrated effect states at t = 0: motors at the speeds of the first command (like the
+    command filter, NOTES.md section 4: no start-up spike)."""
     rotor = None
     if options.motor_lag:
         rotor = jnp.sqrt(jnp.maximum(commanded_rotor_speed(vehicle, model, first_inputs)[1], 0.0)).astype(dtype)
-    return EffectState(wind_state, rotor)
+    return EffectState(rotor)
+
+
+def init_wind(effects: Effects, options: EffectOptions, key: jax.Array, dtype):
+    """The wind's filter states at t = 0 (``key``: the rollout's key), drawn from their stationary
+    distribution so that the gust is stationary from the start; None without wind."""
+    return wind.stationary_state(jax.random.fold_in(key, _STREAM + 1), effects.wind_time, dtype) if options.wind else None

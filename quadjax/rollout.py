@@ -156,7 +156,9 @@ class Carry(NamedTuple):
     ``effects_noise`` the effects' held (wind (3,), sensor (12,)) noise; ``sensor_stream`` the
     generator the sensor noise is drawn from (``effects.sensor_stream``, (4,) uint32; None
     without sensors); ``measurements`` the sensors' delay line of past true states
-    (``effects.init_buffer``; None without a delay).
+    (``effects.init_buffer``; None without a delay); ``wind_filter`` the wind's five filter
+    states at the step's start (``effects.init_wind``, solved exactly from step to step; None
+    without wind).
     """
 
     state: ClosedLoopState
@@ -167,6 +169,7 @@ class Carry(NamedTuple):
     effects_noise: tuple = (None, None)
     measurements: jnp.ndarray | None = None
     sensor_stream: jnp.ndarray | None = None
+    wind_filter: jnp.ndarray | None = None
 
 
 def accumulator(options: SimulationOptions):
@@ -182,7 +185,7 @@ def init(p: Params, dt, options: SimulationOptions) -> Carry:
     """The carry at t = 0: initial state, metrics initialised on the sample at t = 0."""
     dtype = jnp.result_type(dt)
     e = options.effects
-    state0 = initial_state(p.model, p.gains, options.controller, p.scenario, p.effects, e, p.key, p.vehicle)
+    state0 = initial_state(p.model, p.gains, options.controller, p.scenario, p.effects, e, p.vehicle)
     error0 = state0.plant.position[:3] - reference_at(p.scenario.reference, jnp.zeros((), dtype)).position[:3]
     sample0 = Sample(
         index=jnp.zeros((), jnp.int32),
@@ -198,7 +201,8 @@ def init(p: Params, dt, options: SimulationOptions) -> Carry:
     held = (jnp.zeros(3, dtype) if e.wind else None, jnp.zeros(12, dtype) if e.sensors else None)
     buffer = fx.init_buffer(e, state0.plant)
     stream = fx.sensor_stream(p.key) if e.sensors else None
-    return Carry(state0, metrics, jnp.zeros((), bool), jnp.zeros((), dtype), jnp.zeros(6, dtype), held, buffer, stream)
+    return Carry(state0, metrics, jnp.zeros((), bool), jnp.zeros((), dtype), jnp.zeros(6, dtype), held, buffer, stream,
+                 fx.init_wind(p.effects, e, p.key, dtype))
 
 
 def draw_noise(p: Params, step, dt) -> jnp.ndarray:
@@ -213,12 +217,13 @@ def draw_wind_noise(p: Params, step, dt, options: SimulationOptions) -> jnp.ndar
 
 def step_inputs(carry: Carry, step, p: Params, dt, options: SimulationOptions):
     """(D (6,) held over step k, what the effects hold over it or None, the carry with the
-    sensors' delay line of this step)."""
+    sensors' delay line of this step and the wind's filter states at its end)."""
     disturbance = disturbance_with_noise(p.scenario.disturbance, step * dt, carry.noise)
     if not options.effects.active:
         return disturbance, None, carry
-    held, buffer = fx.prepare_step(p.effects, options.effects, carry.effects_noise, carry.state.plant, carry.measurements, step, dt)
-    return disturbance, held, carry._replace(measurements=buffer)
+    held, buffer, wind_filter = fx.prepare_step(p.effects, options.effects, carry.effects_noise, carry.state.plant,
+                                                carry.measurements, carry.wind_filter, p.vehicle, step, dt)
+    return disturbance, held, carry._replace(measurements=buffer, wind_filter=wind_filter)
 
 
 def vector_field(p: Params, options: SimulationOptions, disturbance, held):

@@ -30,10 +30,13 @@ W(h) = W20 ln(h / z0) / ln(20 / z0) with z0 = 0.15 ft (flight phase C, near the 
 mean speed is given.
 
 Simulation (``quadjax.effects``): the filters run with unit intensity (sigma = 1) as five states
-(u: 1, v: 2, w: 2) integrated by the same RK4 step as the closed loop; the white noise is a
-sample-and-hold signal of variance 1 / h over hold intervals of h seconds (the discrete stand-in
-for unit-intensity white noise, accurate while h << T), and the output is scaled by sigma. The states start from their stationary distribution, so the gust is
-stationary from t = 0.
+(u: 1, v: 2, w: 2); the white noise is a sample-and-hold signal of variance 1 / h over hold
+intervals of h seconds (the discrete stand-in for unit-intensity white noise, accurate while
+h << T), and the output is scaled by sigma. The states start from their stationary
+distribution, so the gust is stationary from t = 0. The filters are linear and their input is
+constant over a step, so they are not integrated numerically: ``propagate`` gives their state
+exactly (x(t + tau) = Phi(tau) x(t) + Gamma(tau) n, the zero-order-hold solution), and the
+simulator evaluates it at the start, the midpoint and the end of each step (the nodes of RK4).
 """
 
 from __future__ import annotations
@@ -121,6 +124,40 @@ def filter_output(state: jnp.ndarray, tc: jnp.ndarray) -> jnp.ndarray:
     ])
 
 
+def _one_minus_decay_times_1_plus(x):
+    """1 - exp(-x) (1 + x) for x >= 0, accurate to float32 rounding also for x << 1, where the
+    difference cancels (about x^2 / 2): its Taylor series below x = 0.5, the formula above."""
+    series = x * x * (0.5 + x * (-1.0 / 3.0 + x * (1.0 / 8.0 + x * (-1.0 / 30.0 + x * (1.0 / 144.0 + x * (-1.0 / 840.0 + x * (1.0 / 5760.0 + x * (-1.0 / 45360.0))))))))
+    formula = 1.0 - jnp.exp(-x) * (1.0 + x)
+    return jnp.where(x < 0.5, series, formula)
+
+
+def propagate(state: jnp.ndarray, noise: jnp.ndarray, tc: jnp.ndarray, tau) -> jnp.ndarray:
+    """The five filter states after ``tau`` seconds of constant input ``noise`` (3,), exactly:
+    the filters of ``filter_derivative`` are linear, so x(t + tau) = Phi(tau) x(t) + Gamma(tau) n.
+
+    u (x' = -x / T + sqrt(2 / T) n), with e = exp(-tau / T):
+        x <- e x + sqrt(2 T) (1 - e) n
+    v, w (a double pole at -1 / T), with x = tau / T, e = exp(-x):
+        x1 <- e ((1 + x) x1 + tau x2) + (1 - e (1 + x)) n
+        x2 <- e (-(x / T) x1 + (1 - x) x2) + (x / T) e n
+    Every coefficient depends only on (T, tau), constants of a rollout: XLA computes them once,
+    before the time loop, and a step costs about 20 multiply-adds.
+    """
+    ratio = tau / tc  # (3,) tau / T
+    decay = jnp.exp(-ratio)
+    u = decay[0] * state[0] + jnp.sqrt(2.0 * tc[0]) * -jnp.expm1(-ratio[0]) * noise[0]
+
+    def second_order(x1, x2, n, i):
+        e, x, rate = decay[i], ratio[i], ratio[i] / tc[i]
+        return (e * (1.0 + x) * x1 + (e * tau) * x2 + _one_minus_decay_times_1_plus(x) * n,
+                -(e * rate) * x1 + (e * (1.0 - x)) * x2 + (e * rate) * n)
+
+    v1, v2 = second_order(state[1], state[2], noise[1], 1)
+    w1, w2 = second_order(state[3], state[4], noise[2], 2)
+    return jnp.stack([u, v1, v2, w1, w2])
+
+
 def stationary_state(key: jax.Array, tc: jnp.ndarray, dtype=None) -> jnp.ndarray:
     """A draw from the filters' stationary distribution: x_u ~ N(0, 1); for v and w, x1 and x2
     are independent with variances 1 / (4 T) and 1 / (4 T^3)."""
@@ -145,11 +182,10 @@ def gust_in_world(gust_uvw: jnp.ndarray, heading: jnp.ndarray) -> jnp.ndarray:
 
 
 def simulate_filters(key: jax.Array, tc, n_steps: int, dt: float, n_runs: int = 1, hold: int = 1):
-    """Unit-variance gusts (n_runs, n_steps, 3) from the same RK4-with-held-noise scheme the
-    closed loop uses (one noise sample of variance 1 / (hold dt) per ``hold`` steps), started
-    from the stationary distribution (for tests and plots), driven by the simulator's one time
-    loop, ``rollout.scan``."""
-    from quadjax.integrate import rk4_step
+    """Unit-variance gusts (n_runs, n_steps, 3) from the scheme the closed loop uses (one noise
+    sample of variance 1 / (hold dt) per ``hold`` steps, the filters ``propagate``d exactly over
+    each step), started from the stationary distribution (for tests and plots), driven by the
+    simulator's one time loop, ``rollout.scan``."""
     from quadjax.rollout import SimulationOptions, scan
 
     tc = jnp.asarray(tc, dtype=float)
@@ -161,9 +197,7 @@ def simulate_filters(key: jax.Array, tc, n_steps: int, dt: float, n_runs: int = 
 
         def step(state, k):
             noise = jax.random.normal(jax.random.fold_in(run_key, k // hold), (3,), dtype=state.dtype) / jnp.sqrt(hold * dt)
-            field = lambda t, y: (filter_derivative(y, noise, tc), None)
-            new, _ = rk4_step(field, k * dt, state, dt)
-            return new, filter_output(state, tc)
+            return propagate(state, noise, tc, dt), filter_output(state, tc)
 
         return scan(step, state0, SimulationOptions(n_steps=n_steps, save_every=1))[1]
 

@@ -14,7 +14,8 @@ every effect (adding the rotor chain and motor lag), and in the nominal program.
 - the delay line shifts the measured signal by exactly k steps (k = 0 .. max_delay), and the
   controller sees the true state at delay 0 and zero noise;
 - the rotor chain applies the true vehicle's k_t; saturation and the motor lag act as specified;
-- wind through drag is c (v_air - v) / m.
+- wind through drag is c (v_air - v) / m, and over a step the drag passes through c v_air / m of
+  the filters solved exactly at the step's start, midpoint and end.
 """
 
 from __future__ import annotations
@@ -151,7 +152,8 @@ def test_controller_sees_the_delayed_sample_and_the_true_state_at_zero_delay():
         for k in range(30):
             plant = PlantState(signal[k, :6], signal[k, 6:])
             sample = fx.sensor_noise(fx.sensor_stream(jax.random.key(k)), jnp.float32)[1]  # drawn, times std 0
-            held, buffer = fx.prepare_step(effects, options, (None, sample), plant, buffer, jnp.asarray(k), jnp.asarray(1e-3))
+            held, buffer, _ = fx.prepare_step(effects, options, (None, sample), plant, buffer, None, PAPER_VEHICLE, jnp.asarray(k),
+                                              jnp.asarray(1e-3))
             m = fx.measured_plant(plant, held)
             seen.append(np.concatenate([m.position, m.velocity]))
             if delay == 0:  # exactly the true state, also at an RK4 stage between samples
@@ -195,5 +197,24 @@ def test_saturation_and_motor_lag():
 def test_wind_enters_as_drag_on_the_relative_velocity():
     effects = fx.no_effects()._replace(wind_mean=jnp.asarray([4.0, -2.0, 0.0]), drag=jnp.asarray(0.3))
     vehicle = PAPER_VEHICLE._replace(mass=0.6)
-    accel = fx.wind_acceleration(effects, jnp.zeros(5), vehicle, jnp.asarray([1.0, 0.0, 0.5, 0, 0, 0]))
-    np.testing.assert_allclose(np.asarray(accel), 0.3 / 0.6 * np.array([3.0, -2.0, -0.5]), rtol=1e-6)
+    dt = jnp.asarray(1e-3)
+    held, _ = fx.wind_over_step(effects, jnp.zeros(5), jnp.zeros(3), vehicle, jnp.asarray(7), dt)
+    for t in (7 * dt, 7.5 * dt, 8 * dt):  # no gust: the air is the mean wind all through the step
+        accel = fx.wind_acceleration(held, t, jnp.asarray([1.0, 0.0, 0.5, 0, 0, 0]))
+        np.testing.assert_allclose(np.asarray(accel), 0.3 / 0.6 * np.array([3.0, -2.0, -0.5]), rtol=1e-5)
+
+
+def test_wind_drag_over_a_step_passes_through_the_exact_air_velocity_at_the_rk4_nodes():
+    """The quadratic the drag follows over a step equals c_drag v_air / m of the filter states
+    propagated exactly to the step's start, midpoint and end (float32 rounding)."""
+    effects = fx.no_effects()._replace(wind_mean=jnp.asarray([1.0, 0.5, 0.0]), wind_sigma=jnp.asarray([0.8, 0.6, 0.4]),
+                                       wind_time=jnp.asarray([1.5, 1.5, 0.3]), wind_heading=jnp.asarray(0.7), drag=jnp.asarray(0.3))
+    state, noise, dt, step = jnp.asarray([0.4, -0.3, 0.2, 0.5, -0.6]), jnp.asarray([1.0, -2.0, 3.0]), 0.01, 3
+    held, end = fx.wind_over_step(effects, state, noise, PAPER_VEHICLE, step, dt)
+    np.testing.assert_array_equal(np.asarray(end), np.asarray(fx.wind.propagate(state, noise, effects.wind_time, dt)))
+    gain = 0.3 / float(PAPER_VEHICLE.mass)
+    for fraction in (0.0, 0.5, 1.0):
+        x = fx.wind.propagate(state, noise, effects.wind_time, fraction * dt)
+        expected = gain * np.asarray(fx.air_velocity(effects, x))
+        got = fx.wind_acceleration(held, (step + fraction) * dt, jnp.zeros(6))
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=0, atol=1e-6 * np.max(np.abs(expected)))

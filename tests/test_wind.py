@@ -1,10 +1,11 @@
 """The Dryden turbulence model (``quadjax.wind``) against its specification.
 
 Parameters: the low-altitude formulas of MIL-F-8785C / MIL-HDBK-1797, recomputed here in feet and
-knots, must match the SI values the module returns. Filters: the RK4-with-held-noise scheme the
-closed loop uses, run on its own over many correlation times, must give unit variance and the
-Dryden autocorrelations exp(-tau/T) (longitudinal) and (1 - tau/2T) exp(-tau/T) (lateral and
-vertical), whose zero crossing sits at tau = 2T.
+knots, must match the SI values the module returns. Filters: their exact solution over a step
+(``propagate``) must equal the filters' differential equations integrated finely by RK4; the
+held-noise scheme the closed loop uses, run on its own over many correlation times, must give unit
+variance and the Dryden autocorrelations exp(-tau/T) (longitudinal) and (1 - tau/2T) exp(-tau/T)
+(lateral and vertical), whose zero crossing sits at tau = 2T.
 """
 
 from __future__ import annotations
@@ -12,10 +13,12 @@ from __future__ import annotations
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from quadjax import wind
+from quadjax.integrate import rk4_step
 
 DT = 1e-3
 TC = np.array([0.05, 0.04, 0.06])  # s: short, so that 40,000 steps hold about 800 correlation times
@@ -48,6 +51,26 @@ def test_time_constants_floor_the_convection_speed():
     tc = wind.time_constants(np.array([[60.0, 60.0, 10.0]]), np.array([0.0]))
     np.testing.assert_allclose(tc, [[120.0, 120.0, 20.0]])  # V = 0.5 m/s
     np.testing.assert_allclose(wind.time_constants(np.array([10.0, 10.0, 5.0]), np.array(5.0)), [2.0, 2.0, 1.0])
+
+
+@pytest.mark.parametrize("tau, substeps", [(1e-3, 10), (0.05, 200), (0.6, 1000), (3.0, 2000)])
+def test_propagate_is_the_filters_solution_under_held_noise(tau, substeps):
+    """The closed form of x(t + tau) equals the filter ODE integrated by RK4 in substeps of at most
+    1.5 ms (float32: rounding of the substeps' sums, about 1e-6 of the state)."""
+    tc = jnp.asarray([1.7, 2.3, 0.4])
+    state, noise = jnp.asarray([0.3, -0.2, 0.5, 0.1, -0.7]), jnp.asarray([1.0, -2.0, 0.5])
+    substep = lambda _, y: rk4_step(lambda t, z: (wind.filter_derivative(z, noise, tc), None), 0.0, y, tau / substeps)[0]
+    fine = jax.jit(lambda y: jax.lax.fori_loop(0, substeps, substep, y))(state)
+    np.testing.assert_allclose(np.asarray(wind.propagate(state, noise, tc, tau)), np.asarray(fine), rtol=0, atol=5e-6)
+
+
+def test_propagate_gain_without_cancellation():
+    """1 - exp(-x) (1 + x), the second-order filters' noise gain, to float32 rounding also where it
+    is x^2 / 2 of nearly equal terms (x = dt / T: 1e-4 .. 1e-3 at dt = 1 ms)."""
+    x = np.array([1e-5, 1e-4, 1e-3, 0.1, 0.3, 0.4999, 0.5, 2.0, 20.0])
+    exact = -np.expm1(-x) - x * np.exp(-x)
+    got = np.asarray(wind._one_minus_decay_times_1_plus(jnp.asarray(x, jnp.float32)), dtype=float)
+    np.testing.assert_allclose(got, exact, rtol=4e-7)
 
 
 def test_filter_output_has_unit_variance(gusts):
