@@ -353,7 +353,7 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
 def params(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: Vehicle, windows, options: SimulationOptions,
            effects: fx.Effects | None = None) -> ro.Params:
     """``rollout.Params`` of N rollouts, every argument with leading axis N (``windows``: a
-    ``MetricWindows`` of (N, 2) leaves); neutral effects where ``options`` compiles effects in but
+    ``MetricWindows`` of (N, 2) leaves, or ``Shared``), except parts given ``Shared``; neutral effects where ``options`` compiles effects in but
     none are given; effects given while none is compiled in are refused."""
     n = jnp.shape(seeds)[0]
     if not options.effects.active:
@@ -474,8 +474,9 @@ def simulate_rollouts(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicl
     leading axis N (the engine's unit), except parts given as ``Shared`` (a job's reference, a
     chunk's one gain set), which are used as given: the engine's jobs decide what to share, so
     that every chunk runs the same program."""
-    n = jnp.shape(seeds)[0]
-    return run(params(gains, scenarios, seeds, vehicles, models, broadcast(timing.windows, n), options, effects), timing.dt, options)
+    # One timing for the batch: its metric windows are held once (``Shared``), so that whether a
+    # step lies in a window is one scalar test per step, not a compare per rollout.
+    return run(params(gains, scenarios, seeds, vehicles, models, Shared(timing.windows), options, effects), timing.dt, options)
 
 
 def rollout(gains: Gains, scenario: Scenario, key: jax.Array, vehicle: Vehicle, model: Vehicle, timing: Timing,
