@@ -63,7 +63,10 @@ def rk4_step(vector_field: Callable, t, y, dt):
     cannot inline one stage's whole expression into every fused loop of the next, and traces
     and compiles the vector field once, not once per stage (a third less compilation for the
     rollouts' gradients); the state, the slopes and the increment are packed (``packing``) into
-    a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each.
+    a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each. The first
+    stage's aux rides in the loop's carry, replaced only at stage 1 (c_1 = 0): as the scan's
+    output it would be stacked over the four stages by a separate in-place update per leaf and
+    stage, 44 small loops a step, 4 % of the nominal step (benchmarks/README.md, session 20).
     """
     pack, unpack = packing(y)
     y0 = pack(y)
@@ -75,18 +78,21 @@ def rk4_step(vector_field: Callable, t, y, dt):
         # inside the loops keeps LLVM from vectorising them. The carry holds the stage's input
         # state itself, so each fused loop of the vector field reads one stored row per state
         # component instead of recomputing y + c dt k from two.
-        y_stage, increment, node, weight = carry
+        y_stage, increment, node, weight, first_aux = carry
         next_node, next_weight = following
         slope, aux = vector_field(t + node * dt, unpack(y_stage))
         k = pack(slope)
         increment = jax.tree_util.tree_map(lambda s, ki: s + weight * ki, increment, k)
-        return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight), aux
+        first_aux = jax.tree_util.tree_map(lambda new, kept: jnp.where(node == 0, new, kept), aux, first_aux)
+        return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight, first_aux), None
 
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
     following = (jnp.append(nodes[1:], 0.0), jnp.append(weights[1:], 0.0))
     zero = tied_to(jax.tree_util.tree_map(jnp.zeros_like, y0), y0)  # see tree.tied_to
-    (_, increment, _, _), aux = jax.lax.scan(stage, (y0, zero, nodes[0], weights[0]), following)
-    return unpack(_axpy(dt / 6.0, increment, y0)), jax.tree_util.tree_map(lambda a: a[0], aux)
+    aux_shapes = jax.eval_shape(lambda packed: vector_field(t, unpack(packed))[1], y0)
+    no_aux = tied_to(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), aux_shapes), y0)
+    (_, increment, _, _, aux), _ = jax.lax.scan(stage, (y0, zero, nodes[0], weights[0], no_aux), following)
+    return unpack(_axpy(dt / 6.0, increment, y0)), aux
 
 
 def euler_step(vector_field: Callable, t, y, dt):
