@@ -353,8 +353,9 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
 def params(gains: Gains, scenarios: Scenario, seeds, vehicles: Vehicle, models: Vehicle, windows, options: SimulationOptions,
            effects: fx.Effects | None = None) -> ro.Params:
     """``rollout.Params`` of N rollouts, every argument with leading axis N (``windows``: a
-    ``MetricWindows`` of (N, 2) leaves, or ``Shared``), except parts given ``Shared``; neutral effects where ``options`` compiles effects in but
-    none are given; effects given while none is compiled in are refused."""
+    ``MetricWindows`` of (N, 2) leaves) except parts given ``Shared``; neutral effects where
+    ``options`` compiles effects in but none are given; effects given while none is compiled in
+    are refused."""
     n = jnp.shape(seeds)[0]
     if not options.effects.active:
         if effects is not None:
