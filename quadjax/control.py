@@ -109,8 +109,7 @@ class ControllerState(NamedTuple):
     error_integral: jnp.ndarray  # e_i = int z_i dt, eq. (8)
     surface_integral: jnp.ndarray  # e_{i+1} = int z_{i+1} dt, eq. (15)
     disturbance_estimate: jnp.ndarray  # D_hat, eq. (29), m/s^2 or rad/s^2
-    k_integral: jnp.ndarray  # oracle: K itself; measured: K - s + s(0) (NOTES.md section 2)
-    initial_surface: jnp.ndarray  # s(0), constant over the rollout (used by the measured K)
+    k_integral: jnp.ndarray  # oracle: K itself; measured: K - s, which starts at -s(0) (NOTES.md section 2)
     filter_angle: jnp.ndarray  # command-filter output (phi_f, theta_f), rad
     filter_rate: jnp.ndarray  # its derivative, rad/s
 
@@ -253,8 +252,9 @@ def control(
         k_integral_rate = [true_disturbance[i] - state.disturbance_estimate[i] for i in range(6)]
     else:
         # s_dot = -z - lambda_{i+1} e_{i+1} - eps sat - (k + c_{i+1}) s + (d - D_hat) along the loop,
-        # so K = s - s(0) + int (z + lambda_{i+1} e_{i+1} + eps sat + (k + c_{i+1}) s) dt.
-        k_estimate = [surface[i] - state.initial_surface[i] + state.k_integral[i] for i in range(6)]
+        # so K = s - s(0) + int (z + lambda_{i+1} e_{i+1} + eps sat + (k + c_{i+1}) s) dt; the
+        # integrator holds K - s, started at -s(0) (``init_controller``), so s(0) is not carried.
+        k_estimate = [surface[i] + state.k_integral[i] for i in range(6)]
         k_integral_rate = [
             error[i]
             + g.lambda_next * state.surface_integral[i]
@@ -270,7 +270,6 @@ def control(
         surface_integral=surface_vector,
         disturbance_estimate=jnp.stack([g.gamma * (surface[i] + g.beta * k_estimate[i]) for i, g in enumerate(axis_gains)]),
         k_integral=jnp.stack(k_integral_rate),
-        initial_surface=jnp.zeros(6, dtype),
         filter_angle=state.filter_rate if filtering else jnp.zeros(2, dtype),
         filter_rate=jnp.stack(filter_accel) if filtering else jnp.zeros(2, dtype),
     )
@@ -281,11 +280,14 @@ def init_controller(
     model: Vehicle, gains: Gains, options: ControllerOptions, plant: PlantState, reference: ReferenceSample
 ) -> ControllerState:
     """Controller state at t = 0: integrals and D_hat zero, the command filter at the first
-    commanded angle (NOTES.md section 4), and s(0) recorded for the measured K."""
+    commanded angle (NOTES.md section 4), and the measured K's integrator at -s(0) (K(0) = 0)."""
     dtype = plant.position.dtype
     zeros6, zeros2 = jnp.zeros(6, dtype), jnp.zeros(2, dtype)
-    blank = ControllerState(zeros6, zeros6, zeros6, zeros6, zeros6, zeros2, zeros2)
+    blank = ControllerState(zeros6, zeros6, zeros6, zeros6, zeros2, zeros2)
     first = control(model, gains, options, plant, blank, reference, zeros6)
     with_filter = blank._replace(filter_angle=first.desired_attitude.astype(dtype))
+    if options.k_estimate == "oracle":
+        return with_filter
+    # The measured K = s + k_integral is zero at t = 0 (NOTES.md section 2): k_integral = -s(0).
     surface = control(model, gains, options, plant, with_filter, reference, zeros6).surface
-    return with_filter._replace(initial_surface=surface)
+    return with_filter._replace(k_integral=-surface)

@@ -111,7 +111,7 @@ def test_desired_attitude_respects_tilt_limit(x64):
 
 def _zero_controller_state():
     zeros6, zeros2 = jnp.zeros(6), jnp.zeros(2)
-    return ControllerState(zeros6, zeros6, zeros6, zeros6, zeros6, zeros2, zeros2)
+    return ControllerState(zeros6, zeros6, zeros6, zeros6, zeros2, zeros2)
 
 
 @pytest.mark.parametrize("controller", PRESETS)
@@ -149,7 +149,7 @@ def _random_closed_loop_state(rng, sample, scale=0.03):
     inversion of eq. (3) is active (IAIBSMC's z loop, k = 20, asks for more than g at larger errors)."""
     near = lambda ref: jnp.asarray(rng.normal(0, scale, 6)).at[:3].add(ref[:3]).at[5].add(ref[3])
     plant = PlantState(near(sample.position), near(sample.velocity))
-    ctrl = ControllerState(*(jnp.asarray(rng.normal(0, scale, 6)) for _ in range(5)),
+    ctrl = ControllerState(*(jnp.asarray(rng.normal(0, scale, 6)) for _ in range(4)),
                            jnp.asarray(rng.normal(0, scale, 2)), jnp.asarray(rng.normal(0, scale, 2)))
     return plant, ctrl
 
@@ -223,14 +223,13 @@ def test_integrator_rates(controller, k_estimate, rng, x64):
             big_k = np.asarray(ctrl.k_integral)
             np.testing.assert_allclose(rate.k_integral, np.asarray(d) - np.asarray(ctrl.disturbance_estimate), atol=1e-12)
         else:
-            big_k = s - np.asarray(ctrl.initial_surface) + np.asarray(ctrl.k_integral)
+            big_k = s + np.asarray(ctrl.k_integral)
         np.testing.assert_allclose(out.k_estimate, big_k, atol=1e-12)
         np.testing.assert_allclose(rate.disturbance_estimate, g["gamma"] * (s + g["beta"] * big_k), rtol=1e-12, atol=1e-10)
         if controller == "AIBC":  # eq. (32): beta = 0, the plain adaptive law
             np.testing.assert_allclose(rate.disturbance_estimate, g["gamma"] * s, rtol=1e-12, atol=1e-10)
         np.testing.assert_allclose(rate.filter_angle, ctrl.filter_rate, atol=1e-12)
         np.testing.assert_allclose(rate.filter_rate, filter_accel, rtol=1e-12, atol=1e-9)
-        np.testing.assert_array_equal(rate.initial_surface, 0.0)
 
 
 @pytest.mark.parametrize("controller", PRESETS)
