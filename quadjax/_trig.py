@@ -8,8 +8,8 @@ about 50 of them. In float32 the functions below reduce the argument to [-pi/2, 
 three-part Cody-Waite reduction and evaluate short polynomials (sin, cos: fitted here; arcsin:
 Cephes ``asinf``), accurate to about 2e-7 absolute (a unit or two in the last place of 1,
 float32 rounding level) for |x| < 2e4 rad; they compile to a few fused multiply-adds that
-vectorise over the batch. In float64 (or any other
-dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin`` themselves, so x64 runs keep full
+vectorise over the batch (``tests/test_trig.py`` holds them to 2e-7, arcsin to 2.5e-7, against
+float64). In float64 (or any other dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin`` themselves, so x64 runs keep full
 double precision. ``sincos`` marks its results ``stored`` (computed once per fused program
 rather than once per reader). The measurements behind all this are in benchmarks/README.md.
 
@@ -42,23 +42,38 @@ _ASIN = (_f32(4.2163199048e-2), _f32(2.4181311049e-2), _f32(4.5470025998e-2), _f
 
 
 @jax.custom_jvp
-def stored(value, like):
-    """``value`` itself, marked for XLA:CPU to compute once and store.
+def stored(value):
+    """``value`` itself, bit for bit, marked for XLA:CPU to compute once and store.
 
     XLA:CPU fuses a cheap elementwise value into every fused loop that reads it, recomputing
     it there; a value with many readers (a sine, a reference sample, a sliding surface) is then
-    evaluated many times per step. A division is one of the operations it will not duplicate,
-    so dividing by one, ``like * 0 + 1`` (exactly 1 for finite ``like``, unknown to the
-    compiler), makes it store the value once instead. The result equals ``value`` bit for bit.
-    Its derivative is the value's derivative, stored the same way (it has the same readers).
+    evaluated many times per step. A reduction is one of the operations it will not duplicate,
+    so each element is written as the product of the pair (value, 1): exactly the value for
+    every float (signed zeros, infinities and NaN included; XLA:CPU flushes subnormals in any
+    arithmetic), stored once. A division by ``like * 0 + 1`` did the same before, at the cost of
+    a divide per element: the nominal step is 3.6 % faster this way (benchmarks/README.md,
+    session 21). A small array is stored element by element (``_SMALL``: reduced whole, the
+    sensors' (6,) vectors made the effects step 1.6 x slower). The derivative is the value's
+    derivative, stored the same way but as a sum with 0, which reverse mode can transpose.
     """
-    return value / (like * 0 + 1)
+    return _each(jnp.asarray(value), lambda x: jnp.prod(jnp.stack([x, jnp.ones_like(x)]), axis=0))
 
 
 @stored.defjvp
 def _stored_jvp(primals, tangents):
-    value, like = primals
-    return stored(value, like), stored(tangents[0], like)
+    (value,), (tangent,) = primals, tangents
+    return stored(value), _each(jnp.asarray(tangent), lambda x: jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0))
+
+
+_SMALL = 16
+"""Arrays of at most this many elements (a rollout's vectors, batched or not) are stored element
+by element; a larger one (a time grid, a batch outside ``vmap``) is reduced whole."""
+
+
+def _each(value, store):
+    if value.ndim == 0 or value.size > _SMALL:
+        return store(value)
+    return jnp.stack([_each(v, store) for v in value])
 
 
 def _is_f32(x) -> bool:
@@ -70,7 +85,7 @@ def sincos(x):
     """(sin x, cos x) sharing one range reduction; x in rad."""
     x = jnp.asarray(x)
     if not _is_f32(x):
-        return stored(jnp.sin(x), x), stored(jnp.cos(x), x)
+        return stored(jnp.sin(x)), stored(jnp.cos(x))
     j = jnp.round(x * _f32(1.0 / math.pi))  # nearest half turn: x = j pi + r, |r| <= pi/2
     r = ((x - j * _PI_1) - j * _PI_2) - j * _PI_3
     z = r * r
@@ -79,7 +94,7 @@ def sincos(x):
     odd = (j.astype(jnp.int32) & 1) != 0  # sin(r + pi) = -sin r, cos(r + pi) = -cos r
     sin_x = jnp.where(odd, -sin_r, sin_r)
     cos_x = jnp.where(odd, -cos_r, cos_r)
-    return stored(sin_x, x), stored(cos_x, x)
+    return stored(sin_x), stored(cos_x)
 
 
 def sin(x):

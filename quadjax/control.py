@@ -202,11 +202,11 @@ def control(
         z_dot = q_dot[i] - ref_velocity
         # s and the commanded acceleration each have many readers (the inputs, the integrators,
         # the estimates): stored once, not recomputed in each (``_trig.stored``; the same bits).
-        s = _trig.stored(sliding_surface(axis_gains.c_i, axis_gains.lambda_i, z, z_dot, state.error_integral[i]), z)
+        s = _trig.stored(sliding_surface(axis_gains.c_i, axis_gains.lambda_i, z, z_dot, state.error_integral[i]))
         a = commanded_acceleration(
             axis_gains, z, z_dot, s, state.surface_integral[i], state.disturbance_estimate[i], ref_acceleration
         )
-        return z, s, _trig.stored(a, z)
+        return z, s, _trig.stored(a)
 
     # Position loops, eqs. (33)-(35).
     position_axes = [axis_law(i, reference.position[i], reference.velocity[i], reference.acceleration[i]) for i in range(3)]
@@ -217,7 +217,7 @@ def control(
     virtual_x, virtual_y = model.mass * accel_x / thrust, model.mass * accel_y / thrust
     tilt_limit = jnp.asarray(options.tilt_limit, accel_x.dtype)
     desired = tuple(
-        _trig.stored(jnp.clip(angle, -tilt_limit, tilt_limit), angle)  # read by the filter, the loops and the output
+        _trig.stored(jnp.clip(angle, -tilt_limit, tilt_limit))  # read by the filter, the loops and the output
         for angle in _desired_angles(virtual_x, virtual_y, reference.position[3])
     )
 

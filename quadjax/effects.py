@@ -271,8 +271,8 @@ def measured_plant(plant: PlantState, held: Held) -> PlantState:
     needed (benchmarks/README.md, session 18)."""
     if held.offset is None:
         return plant
-    return PlantState(stored(plant.position + held.offset[:6], plant.position),
-                      stored(plant.velocity + held.offset[6:], plant.velocity))
+    return PlantState(stored(plant.position + held.offset[:6]),
+                      stored(plant.velocity + held.offset[6:]))
 
 
 def rotor_outputs(effects: Effects, options: EffectOptions, vehicle, model, commanded: jnp.ndarray, speed, held: Held):

@@ -45,7 +45,7 @@ def _axis_at(offset, amplitude, frequency, phase, rate, t):
     velocity = amplitude * frequency * cosine + rate
     acceleration = -amplitude * frequency * frequency * sine
     # Every axis law reads these; stored once, not recomputed in each (see _trig.stored).
-    return tuple(_trig.stored(v, offset) for v in (position, velocity, acceleration))
+    return tuple(_trig.stored(v) for v in (position, velocity, acceleration))
 
 
 def reference_at(reference: Reference, t: jnp.ndarray) -> ReferenceSample:
