@@ -56,18 +56,32 @@ def stored(value):
     sensors' (6,) vectors made the effects step 1.6 x slower). The derivative is the value's
     derivative, stored the same way but as a sum with 0, which reverse mode can transpose.
     """
-    return _each(jnp.asarray(value), lambda x: jnp.prod(jnp.stack([x, jnp.ones_like(x)]), axis=0))
+    return _each(jnp.asarray(value), _product_with_one)
 
 
 @stored.defjvp
 def _stored_jvp(primals, tangents):
     (value,), (tangent,) = primals, tangents
-    return stored(value), _each(jnp.asarray(tangent), lambda x: jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0))
+    return stored(value), _each(jnp.asarray(tangent), _sum_with_zero)
 
 
 _SMALL = 16
 """Arrays of at most this many elements (a rollout's vectors, batched or not) are stored element
 by element; a larger one (a time grid, a batch outside ``vmap``) is reduced whole."""
+
+
+def _pair(x, other):
+    """(x, other) stacked on a new leading axis, in lax primitives (a few per stored value)."""
+    column = jax.lax.broadcast_in_dim(x, (1,) + x.shape, tuple(range(1, x.ndim + 1)))
+    return jax.lax.concatenate([column, jax.lax.full_like(column, other)], 0)
+
+
+def _product_with_one(x):
+    return jax.lax.reduce(_pair(x, 1), np.array(1, x.dtype), jax.lax.mul, (0,))
+
+
+def _sum_with_zero(x):
+    return jax.lax.reduce(_pair(x, 0), np.array(0, x.dtype), jax.lax.add, (0,))
 
 
 def _each(value, store):
