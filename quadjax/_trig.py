@@ -9,9 +9,10 @@ three-part Cody-Waite reduction and evaluate short polynomials (sin, cos: fitted
 Cephes ``asinf``), accurate to about 2e-7 absolute (a unit or two in the last place of 1,
 float32 rounding level) for |x| < 2e4 rad; they compile to a few fused multiply-adds that
 vectorise over the batch (``tests/test_trig.py`` holds them to 2e-7, arcsin to 2.5e-7, against
-float64). In float64 (or any other dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin`` themselves, so x64 runs keep full
-double precision. ``sincos`` marks its results ``stored`` (computed once per fused program
-rather than once per reader). The measurements behind all this are in benchmarks/README.md.
+float64). In float64 (or any other dtype) they are ``jnp.sin``, ``jnp.cos`` and ``jnp.arcsin``
+themselves, so x64 runs keep full double precision. ``sincos`` marks its results ``stored``
+(computed once per fused program rather than once per reader). The measurements behind all
+this are in benchmarks/README.md.
 
 ``sincos`` and ``arcsin`` are jitted, and so are the per-axis pieces of the law, the reference
 and the disturbance (``control.sliding_surface``, ``control.commanded_acceleration``,
