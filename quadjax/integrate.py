@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -50,23 +50,51 @@ def packing(y):
     return pack, unpack
 
 
-def rk4_step(vector_field: Callable, t, y, dt):
-    """One classical Runge-Kutta step of y' = f(t, y).
+class Integrator(NamedTuple):
+    """A fixed-step integrator whose scratch buffers cross steps with the time loop's carry.
+
+    workspace(vector_field, t, y): the buffers a step works in (zeros; None if it needs none).
+    step(vector_field, t, y, dt, workspace) -> (y after dt, aux at (t, y), the workspace to hand
+    the next step). The workspace's values are never read, only its buffers reused: a time loop
+    that carries it saves XLA writing fresh zeros into new buffers at every step (14 copies a
+    step for RK4 in the nominal program: 0.95-0.96 x its time, benchmarks/README.md, session 22).
+    """
+
+    workspace: Callable
+    step: Callable
+
+
+def rk4_workspace(vector_field: Callable, t, y):
+    """Zeros shaped as RK4's stage loop carries its increment (packed as ``packing`` packs y)
+    and the vector field's aux (``rk4_step_in``)."""
+    pack, unpack = packing(y)
+    y0 = pack(y)
+    zero = tied_to(jax.tree_util.tree_map(jnp.zeros_like, y0), y0)  # see tree.tied_to
+    aux_shapes = jax.eval_shape(lambda packed: vector_field(t, unpack(packed))[1], y0)
+    no_aux = tied_to(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), aux_shapes), y0)
+    return zero, no_aux
+
+
+def rk4_step_in(vector_field: Callable, t, y, dt, workspace):
+    """One classical Runge-Kutta step of y' = f(t, y) in the buffers of ``workspace``
+    (``rk4_workspace``; its values are not read): (y after dt, aux, the workspace).
 
     vector_field(t, y) returns (dy/dt, aux); the aux of the first stage (at t, y) is returned
     with the new state, so outputs computed at the start of the step cost nothing extra.
 
     The same arithmetic in the same order as the four stages written out, arranged for XLA
     (see benchmarks/README.md): the four stages run as a ``lax.scan`` over the tableau
-    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment += 6 b_i k_i; stage 1 reads y itself,
-    since 0 * dt * 0 adds nothing), which makes each stage's input a stored loop value, so XLA
-    cannot inline one stage's whole expression into every fused loop of the next, and traces
-    and compiles the vector field once, not once per stage (a third less compilation for the
-    rollouts' gradients); the state, the slopes and the increment are packed (``packing``) into
-    a few arrays of at most 8 leaves, which XLA:CPU writes in one fused loop each. The first
-    stage's aux rides in the loop's carry, replaced only at stage 1 (c_1 = 0): as the scan's
-    output it would be stacked over the four stages by a separate in-place update per leaf and
-    stage, 44 small loops a step, 4 % of the nominal step (benchmarks/README.md, session 20).
+    (k_i = f(t + c_i dt, y + c_i dt k_{i-1}), increment = 6 b_1 k_1 at stage 1, then
+    increment += 6 b_i k_i; stage 1 reads y itself, since 0 * dt * 0 adds nothing), which makes
+    each stage's input a stored loop value, so XLA cannot inline one stage's whole expression
+    into every fused loop of the next, and traces and compiles the vector field once, not once
+    per stage (a third less compilation for the rollouts' gradients); the state, the slopes and
+    the increment are packed (``packing``) into a few arrays of at most 8 leaves, which XLA:CPU
+    writes in one fused loop each. The first stage's aux rides in the loop's carry, replaced
+    only at stage 1 (c_1 = 0): as the scan's output it would be stacked over the four stages by
+    a separate in-place update per leaf and stage, 44 small loops a step, 4 % of the nominal
+    step (benchmarks/README.md, session 20). Stage 1 writes both the increment and the aux, so
+    the buffers they start in may hold anything (the previous step's).
     """
     pack, unpack = packing(y)
     y0 = pack(y)
@@ -82,17 +110,22 @@ def rk4_step(vector_field: Callable, t, y, dt):
         next_node, next_weight = following
         slope, aux = vector_field(t + node * dt, unpack(y_stage))
         k = pack(slope)
-        increment = jax.tree_util.tree_map(lambda s, ki: s + weight * ki, increment, k)
-        first_aux = jax.tree_util.tree_map(lambda new, kept: jnp.where(node == 0, new, kept), aux, first_aux)
+        first = node == 0
+        increment = jax.tree_util.tree_map(lambda s, ki: jnp.where(first, weight * ki, s + weight * ki), increment, k)
+        first_aux = jax.tree_util.tree_map(lambda new, kept: jnp.where(first, new, kept), aux, first_aux)
         return (_axpy(next_node * dt, k, y0), increment, next_node, next_weight, first_aux), None
 
     nodes, weights = jnp.asarray(_RK4_NODES, dtype), jnp.asarray(_RK4_WEIGHTS, dtype)
     following = (jnp.append(nodes[1:], 0.0), jnp.append(weights[1:], 0.0))
-    zero = tied_to(jax.tree_util.tree_map(jnp.zeros_like, y0), y0)  # see tree.tied_to
-    aux_shapes = jax.eval_shape(lambda packed: vector_field(t, unpack(packed))[1], y0)
-    no_aux = tied_to(jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype), aux_shapes), y0)
-    (_, increment, _, _, aux), _ = jax.lax.scan(stage, (y0, zero, nodes[0], weights[0], no_aux), following)
-    return unpack(_axpy(dt / 6.0, increment, y0)), aux
+    increment, no_aux = workspace
+    (_, increment, _, _, aux), _ = jax.lax.scan(stage, (y0, increment, nodes[0], weights[0], no_aux), following)
+    return unpack(_axpy(dt / 6.0, increment, y0)), aux, (increment, aux)
+
+
+def rk4_step(vector_field: Callable, t, y, dt):
+    """One classical Runge-Kutta step of y' = f(t, y): (y after dt, aux at (t, y)); ``rk4_step_in``
+    in a fresh workspace."""
+    return rk4_step_in(vector_field, t, y, dt, rk4_workspace(vector_field, t, y))[:2]
 
 
 def euler_step(vector_field: Callable, t, y, dt):
@@ -101,4 +134,7 @@ def euler_step(vector_field: Callable, t, y, dt):
     return _axpy(dt, k1, y), aux
 
 
-INTEGRATORS = {"rk4": rk4_step, "euler": euler_step}
+INTEGRATORS = {
+    "rk4": Integrator(rk4_workspace, rk4_step_in),
+    "euler": Integrator(lambda vector_field, t, y: None, lambda vector_field, t, y, dt, workspace: (*euler_step(vector_field, t, y, dt), None)),
+}

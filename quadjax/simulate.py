@@ -322,9 +322,10 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     finish = _columnwise(lambda c, q, y, out, d, k: ro.finish_step(c, k, q, dt, options, y, out, d), shared=1,
                          result=lambda r: (_split(r[0]), r[1]))
     one_field = _columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), shared=1)
-    integrate = INTEGRATORS[options.integrator]
+    integrator = INTEGRATORS[options.integrator]
 
-    def step(carry, k):
+    def step(carry_and_workspace, k):
+        carry, workspace = carry_and_workspace
         carry = unpack(carry)
         cols = columns
         if options.reverse_mode:
@@ -333,14 +334,23 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
         carry = refresh(carry, k)
         disturbance, held, carry = step_inputs(carry, cols, k)
         field = lambda tau, y: one_field(cols, disturbance, held, y, tau)
-        proposed, out = integrate(field, k * dt, carry.state, dt)
+        proposed, out, workspace = integrator.step(field, k * dt, carry.state, dt, workspace)
         new, saved = finish(carry, cols, proposed, out, disturbance, k)
-        return pack(new), saved
+        return (pack(new), workspace), saved
+
+    # The integrator's scratch buffers cross steps with the carry (``integrate.Integrator``);
+    # their shapes come from the vector field of step 0, traced for its shapes only.
+    def workspace_of(carry):
+        disturbance, held, carry = step_inputs(carry, columns, jnp.zeros((), jnp.int32))
+        field = lambda tau, y: one_field(columns, disturbance, held, y, tau)
+        return integrator.workspace(field, jnp.zeros((), jnp.result_type(dt)), carry.state)
+
+    workspace0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(workspace_of, carry0))
 
     # The first carry is tied to the gains (``tree.tied_to``): under jvp or vmap of the whole
     # rollout (forward-mode gradients, the tuner's candidates) scan's fixed point over the carry
     # then holds after one pass over the step (a forward-mode gradient traces in half the time).
-    final, saved = ro.scan(step, tied_to(pack(carry0), columns.gains), options)
+    (final, _), saved = ro.scan(step, tied_to((pack(carry0), workspace0), columns.gains), options)
     metrics = _columnwise(lambda c, q: ro.finalize(c, q, dt, options), result=lambda r: r)(unpack(final), columns)
     if saved is not None:
         saved = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 1, 0), saved)  # (T, N, ...) -> (N, T, ...)

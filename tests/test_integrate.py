@@ -11,7 +11,7 @@ import quadjax as q
 from conftest import as_floats, jit_rollout, preset, scenario, short_run
 from quadjax.closed_loop import closed_loop_derivative, initial_state
 from quadjax.disturbances import disturbance_at
-from quadjax.integrate import euler_step, rk4_step
+from quadjax.integrate import INTEGRATORS, euler_step, rk4_step
 
 V = q.PAPER_VEHICLE
 
@@ -56,6 +56,26 @@ def test_rk4_and_euler_orders_on_a_linear_pytree():
             assert max(float(w) for w in worst) == 0.0  # aux is t_k, exactly
             errors = [np.max(np.abs(np.asarray(y) - exact(1.0))) for y in finals]
             assert abs(_fit_order(1.0 / np.array(ns), errors) - expected) < 0.15
+
+
+def test_a_workspace_holding_anything_gives_the_fresh_step():
+    """The time loop hands RK4 the previous step's buffers (``Integrator.workspace``): whatever
+    they hold (here NaN, infinities, -0), the step is bit for bit the step in fresh zeros, and it
+    hands back buffers shaped as it took them."""
+    field = lambda t, y: ({"a": -0.3 * y["a"] - 2.0 * y["b"], "b": 2.0 * y["a"] + jnp.sin(t) * y["b"]}, {"t": t, "b": y["b"]})
+    y = {"a": jnp.asarray(0.7, jnp.float32), "b": jnp.asarray(-0.2, jnp.float32)}
+    t, dt = jnp.asarray(0.1, jnp.float32), jnp.asarray(1e-2, jnp.float32)
+    rk4 = INTEGRATORS["rk4"]
+    fresh = rk4.workspace(field, t, y)
+    garbage = [jnp.nan, jnp.inf, -jnp.inf, -0.0, 3.0e38]
+    leaves, treedef = jax.tree_util.tree_flatten(fresh)
+    filled = jax.tree_util.tree_unflatten(treedef, [jnp.full_like(x, garbage[i % len(garbage)]) for i, x in enumerate(leaves)])
+    expected = jax.jit(rk4_step, static_argnums=0)(field, t, y, dt)
+    stepped, aux, handed_back = jax.jit(rk4.step, static_argnums=0)(field, t, y, dt, filled)
+    for got, want in zip(jax.tree_util.tree_leaves((stepped, aux)), jax.tree_util.tree_leaves(expected)):
+        np.testing.assert_array_equal(np.asarray(got).view(np.uint32), np.asarray(want).view(np.uint32))
+    assert jax.tree_util.tree_structure(handed_back) == treedef
+    assert [x.shape for x in jax.tree_util.tree_leaves(handed_back)] == [x.shape for x in leaves]
 
 
 def _closed_loop_integrator(step_fn, gains, sc):
