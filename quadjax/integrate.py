@@ -57,7 +57,8 @@ class Integrator(NamedTuple):
     step(vector_field, t, y, dt, workspace) -> (y after dt, aux at (t, y), the workspace to hand
     the next step). The workspace's values are never read, only its buffers reused: a time loop
     that carries it saves XLA writing fresh zeros into new buffers at every step (14 copies a
-    step for RK4 in the nominal program: 0.95-0.96 x its time, benchmarks/README.md, session 22).
+    step for RK4 in the nominal program: 0.93-0.96 x its time in three of four paired runs,
+    benchmarks/README.md, session 22).
     """
 
     workspace: Callable
@@ -134,7 +135,12 @@ def euler_step(vector_field: Callable, t, y, dt):
     return _axpy(dt, k1, y), aux
 
 
+def euler_step_in(vector_field: Callable, t, y, dt, workspace):
+    """``euler_step`` with ``rk4_step_in``'s signature (Euler needs no workspace: None)."""
+    return (*euler_step(vector_field, t, y, dt), None)
+
+
 INTEGRATORS = {
     "rk4": Integrator(rk4_workspace, rk4_step_in),
-    "euler": Integrator(lambda vector_field, t, y: None, lambda vector_field, t, y, dt, workspace: (*euler_step(vector_field, t, y, dt), None)),
+    "euler": Integrator(lambda vector_field, t, y: None, euler_step_in),
 }

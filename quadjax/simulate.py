@@ -324,6 +324,11 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     one_field = _columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), shared=1)
     integrator = INTEGRATORS[options.integrator]
 
+    def inputs_and_field(carry, cols, k):
+        """(D of step k, the closed loop's vector field over it, the carry with the step's effects inputs)."""
+        disturbance, held, carry = step_inputs(carry, cols, k)
+        return disturbance, lambda tau, y: one_field(cols, disturbance, held, y, tau), carry
+
     def step(carry_and_workspace, k):
         carry, workspace = carry_and_workspace
         carry = unpack(carry)
@@ -332,8 +337,7 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
             carry = carry._replace(state=ro.finite_cotangent(carry.state))
             cols = ro.finite_cotangent(columns)
         carry = refresh(carry, k)
-        disturbance, held, carry = step_inputs(carry, cols, k)
-        field = lambda tau, y: one_field(cols, disturbance, held, y, tau)
+        disturbance, field, carry = inputs_and_field(carry, cols, k)
         proposed, out, workspace = integrator.step(field, k * dt, carry.state, dt, workspace)
         new, saved = finish(carry, cols, proposed, out, disturbance, k)
         return (pack(new), workspace), saved
@@ -341,8 +345,7 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     # The integrator's scratch buffers cross steps with the carry (``integrate.Integrator``);
     # their shapes come from the vector field of step 0, traced for its shapes only.
     def workspace_of(carry):
-        disturbance, held, carry = step_inputs(carry, columns, jnp.zeros((), jnp.int32))
-        field = lambda tau, y: one_field(columns, disturbance, held, y, tau)
+        _, field, carry = inputs_and_field(carry, columns, jnp.zeros((), jnp.int32))
         return integrator.workspace(field, jnp.zeros((), jnp.result_type(dt)), carry.state)
 
     workspace0 = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(workspace_of, carry0))
