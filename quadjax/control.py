@@ -195,16 +195,17 @@ def control(
     """
     q, q_dot = plant.position, plant.velocity
 
+    axis_gains = [_slice(gains, i) for i in range(6)]
+
     def axis_law(i, ref_position, ref_velocity, ref_acceleration):
         """Axis i: error z (6), surface s (18) and the commanded acceleration of eq. (29)."""
-        axis_gains = _slice(gains, i)
         z = q[i] - ref_position
         z_dot = q_dot[i] - ref_velocity
         # s and the commanded acceleration each have many readers (the inputs, the integrators,
         # the estimates): stored once, not recomputed in each (``_trig.stored``; the same bits).
-        s = _trig.stored(sliding_surface(axis_gains.c_i, axis_gains.lambda_i, z, z_dot, state.error_integral[i]))
+        s = _trig.stored(sliding_surface(axis_gains[i].c_i, axis_gains[i].lambda_i, z, z_dot, state.error_integral[i]))
         a = commanded_acceleration(
-            axis_gains, z, z_dot, s, state.surface_integral[i], state.disturbance_estimate[i], ref_acceleration
+            axis_gains[i], z, z_dot, s, state.surface_integral[i], state.disturbance_estimate[i], ref_acceleration
         )
         return z, s, _trig.stored(a)
 
@@ -246,7 +247,6 @@ def control(
     # Controller integrators, eqs. (8), (15), (24), (29).
     error = [z for z, _, _ in position_axes + attitude_axes]
     surface = [s for _, s, _ in position_axes + attitude_axes]
-    axis_gains = [_slice(gains, i) for i in range(6)]
     if options.k_estimate == "oracle":
         k_estimate = [state.k_integral[i] for i in range(6)]
         k_integral_rate = [true_disturbance[i] - state.disturbance_estimate[i] for i in range(6)]
@@ -288,6 +288,12 @@ def init_controller(
     with_filter = blank._replace(filter_angle=first.desired_attitude.astype(dtype))
     if options.k_estimate == "oracle":
         return with_filter
-    # The measured K = s + k_integral is zero at t = 0 (NOTES.md section 2): k_integral = -s(0).
-    surface = control(model, gains, options, plant, with_filter, reference, zeros6).surface
+    # The measured K = s + k_integral is zero at t = 0 (NOTES.md section 2): k_integral = -s(0),
+    # with s(0) against the filter started above. Only the roll and pitch surfaces read the
+    # filter: theirs, eq. (18) with e_i = 0 and the filter at rest, replace the first call's.
+    surface = first.surface
+    if options.attitude_derivatives == "filter":
+        at_rest = [sliding_surface(gains.c_i[3 + j], gains.lambda_i[3 + j], plant.position[3 + j] - with_filter.filter_angle[j],
+                                   plant.velocity[3 + j] - with_filter.filter_rate[j], zeros6[3 + j]) for j in range(2)]
+        surface = jnp.concatenate([surface[:3], jnp.stack(at_rest), surface[5:]])
     return with_filter._replace(k_integral=-surface)

@@ -317,11 +317,15 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
     packings = {name: packing(getattr(carry0, name)) for name in _PACKED}
     pack = lambda c: c._replace(**{name: packings[name][0](getattr(c, name)) for name in _PACKED})
     unpack = lambda c: c._replace(**{name: packings[name][1](getattr(c, name)) for name in _PACKED})
-    step_inputs = _columnwise(lambda c, q, k: ro.step_inputs(c, k, q, dt, options), shared=1)
+    # The step's inputs and vector field are each called twice, for the workspace's shapes below
+    # and in the step, on arguments of the same shapes: jitted, they are traced once (the second
+    # call reuses the first's jaxpr; XLA inlines them, so the program is the same). That is a
+    # fifth of the rollout's tracing and lowering (benchmarks/README.md, session 23).
+    step_inputs = jax.jit(_columnwise(lambda c, q, k: ro.step_inputs(c, k, q, dt, options), shared=1))
     # The carry stays split; the trajectory sample is stored as documented, (N, ...) per leaf.
     finish = _columnwise(lambda c, q, y, out, d, k: ro.finish_step(c, k, q, dt, options, y, out, d), shared=1,
                          result=lambda r: (_split(r[0]), r[1]))
-    one_field = _columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), shared=1)
+    one_field = jax.jit(_columnwise(lambda q, d, h, y, tau: ro.vector_field(q, options, d, h)(tau, y), shared=1))
     integrator = INTEGRATORS[options.integrator]
 
     def inputs_and_field(carry, cols, k):
@@ -343,7 +347,7 @@ def _chunk(p: ro.Params, dt, options: SimulationOptions):
         return (pack(new), workspace), saved
 
     # The integrator's scratch buffers cross steps with the carry (``integrate.Integrator``);
-    # their shapes come from the vector field of step 0, traced for its shapes only.
+    # their shapes come from the vector field of step 0 (jitted above: the step reuses its trace).
     def workspace_of(carry):
         _, field, carry = inputs_and_field(carry, columns, jnp.zeros((), jnp.int32))
         return integrator.workspace(field, jnp.zeros((), jnp.result_type(dt)), carry.state)

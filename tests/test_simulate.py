@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import quadjax as q
+from quadjax import closed_loop
+from quadjax import control as control_module
 from conftest import as_floats, assert_tree_allclose, index, jit_rollout, preset, scenario, short_run, stack
 
 V = q.PAPER_VEHICLE
@@ -111,10 +113,11 @@ def test_jit_equals_eager(x64):
     assert float(compiled[0]["max_error_x"]) > 0.9  # it really ran (x starts 1 m off target)
 
 
-def test_second_call_does_not_recompile():
+def test_second_call_does_not_recompile(monkeypatch):
     """New gain values, seeds, disturbance amplitudes, tilt limit and fly-away bound are traced
     data: no new compilation. A changed static option does compile (so the counter can catch a
-    recompilation)."""
+    recompilation), and traces the control law twice: once for the initial state, once for the
+    vector field, which the workspace's shapes and the RK4 stage loop share (``simulate._chunk``)."""
     gains, scenarios = _gain_sets(), _scenarios()
     jax.block_until_ready(_batch(gains, scenarios, SEEDS))
     compiled = q.simulate_batch._cache_size()
@@ -135,8 +138,14 @@ def test_second_call_does_not_recompile():
     assert np.all(np.asarray(tilted["peak_tilt"]) < np.asarray(base["peak_tilt"]))
     assert np.all(np.asarray(tilted["diverged"])) and not np.any(np.asarray(base["diverged"]))
     timing, options = short_run(0.01)
+    traced = []
+    law = closed_loop.control
+    counted = lambda *args: traced.append(1) or law(*args)
+    monkeypatch.setattr(closed_loop, "control", counted)
+    monkeypatch.setattr(control_module, "control", counted)
     q.simulate_batch(stack(*gains), stack(*scenarios), SEEDS, V, V, timing, options)
     assert q.simulate_batch._cache_size() == compiled + 1
+    assert len(traced) == 2
 
 
 def test_options_are_pytrees_of_their_numbers():
