@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -125,6 +127,22 @@ def test_closed_loop_convergence_orders(x64):
     dts = np.array([2.5e-3, 1.25e-3, 6.25e-4, 3.125e-4])
     euler_errors = errors(euler, dts)
     assert 0.8 <= _fit_order(dts, euler_errors) <= 1.2, euler_errors
+
+
+def test_a_rollout_with_euler_takes_euler_steps(x64):
+    """``integrator = "euler"`` in a real rollout (whose time loop then carries no integrator
+    workspace) is the explicit Euler step of the closed loop: every stored state is that of a
+    plain loop of ``euler_step`` (float64; hover_d1's D is constant, so the key plays no part).
+    Measured: equal to 4e-16; the same rollout with RK4 differs from it by up to 7e-4 in the
+    positions and 0.07 in the velocities (the 200 rad/s command filter), so the tolerance tells them apart."""
+    gains, sc = preset("IAIIBC"), scenario("hover_d1")
+    timing, options = short_run(0.02, save_every=1)
+    _, trajectory = jit_rollout(gains, sc, jax.random.key(0), V, V, timing, dataclasses.replace(options, integrator="euler"))
+    euler = _closed_loop_integrator(euler_step, gains, sc)
+    for k in (1, 7, options.n_steps - 1):  # sample k holds the state after k steps
+        state = np.asarray(euler(k, 1e-3))
+        np.testing.assert_allclose(np.asarray(trajectory.position[k]), state[:6], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(trajectory.velocity[k]), state[6:12], rtol=0, atol=1e-12)
 
 
 # Measured on hover_d1, IAIBSMC hover gains, 3 s at dt = 1e-3: the largest relative difference
