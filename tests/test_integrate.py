@@ -140,7 +140,7 @@ def test_a_rollout_with_euler_takes_euler_steps(x64):
     _, trajectory = jit_rollout(gains, sc, jax.random.key(0), V, V, timing, dataclasses.replace(options, integrator="euler"))
     euler = _closed_loop_integrator(euler_step, gains, sc)
     for k in (1, 7, options.n_steps - 1):  # sample k holds the state after k steps
-        state = np.asarray(euler(k, 1e-3))
+        state = np.asarray(euler(k, timing.dt))
         np.testing.assert_allclose(np.asarray(trajectory.position[k]), state[:6], rtol=0, atol=1e-12)
         np.testing.assert_allclose(np.asarray(trajectory.velocity[k]), state[6:12], rtol=0, atol=1e-12)
 
