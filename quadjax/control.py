@@ -30,7 +30,7 @@ from quadjax import _trig
 from quadjax.dynamics import PlantState, tilt_cosine
 from quadjax.params import Vehicle
 from quadjax.references import ReferenceSample
-from quadjax.tree import register_options
+from quadjax.tree import components, register_options, unstack
 
 K_ESTIMATES = ("measured", "oracle")
 ATTITUDE_DERIVATIVES = ("filter", "zero")
@@ -153,11 +153,6 @@ def commanded_acceleration(gains: Gains, error, error_rate, surface, surface_int
     )
 
 
-def _slice(gains: Gains, axes) -> Gains:
-    """The gains of some axes (a slice) or of one axis (an int, giving scalars)."""
-    return Gains(*(g[axes] for g in gains[:-1]), gains.delta)
-
-
 def _desired_angles(virtual_x, virtual_y, yaw):
     """Eq. (3) inverted for (phi_d, theta_d), before the tilt limit, as two separate values."""
     spsi, cpsi = _trig.sincos(yaw)
@@ -193,9 +188,13 @@ def control(
     ``vmap`` every intermediate is then one array over the batch, with no concatenation or
     transposition between the axes (see ``simulate``).
     """
-    q, q_dot = plant.position, plant.velocity
-
-    axis_gains = [_slice(gains, i) for i in range(6)]
+    # Every vector as its scalar entries, each split off once (``tree.components``).
+    q, q_dot = components(plant.position), components(plant.velocity)
+    axis_gains = unstack(gains)  # six Gains of scalars
+    axis_references = unstack(reference)  # four ReferenceSamples of scalars: x, y, z, psi
+    error_integral, surface_integral, disturbance_estimate, k_integral = (
+        components(v) for v in (state.error_integral, state.surface_integral, state.disturbance_estimate, state.k_integral))
+    filter_angle, filter_rate = components(state.filter_angle), components(state.filter_rate)
 
     def axis_law(i, ref_position, ref_velocity, ref_acceleration):
         """Axis i: error z (6), surface s (18) and the commanded acceleration of eq. (29)."""
@@ -203,14 +202,14 @@ def control(
         z_dot = q_dot[i] - ref_velocity
         # s and the commanded acceleration each have many readers (the inputs, the integrators,
         # the estimates): stored once, not recomputed in each (``_trig.stored``; the same bits).
-        s = _trig.stored(sliding_surface(axis_gains[i].c_i, axis_gains[i].lambda_i, z, z_dot, state.error_integral[i]))
+        s = _trig.stored(sliding_surface(axis_gains[i].c_i, axis_gains[i].lambda_i, z, z_dot, error_integral[i]))
         a = commanded_acceleration(
-            axis_gains[i], z, z_dot, s, state.surface_integral[i], state.disturbance_estimate[i], ref_acceleration
+            axis_gains[i], z, z_dot, s, surface_integral[i], disturbance_estimate[i], ref_acceleration
         )
         return z, s, _trig.stored(a)
 
     # Position loops, eqs. (33)-(35).
-    position_axes = [axis_law(i, reference.position[i], reference.velocity[i], reference.acceleration[i]) for i in range(3)]
+    position_axes = [axis_law(i, *axis_references[i]) for i in range(3)]
     accel_x, accel_y, accel_z = (a for _, _, a in position_axes)
     # z loop, eq. (35): z_ddot = g - cos(phi) cos(theta) U_1 / m, so U_1 = -m (a_z - g) / (cos phi cos theta).
     thrust = -model.mass * (accel_z - model.gravity) / tilt_cosine(q[3:])
@@ -219,25 +218,25 @@ def control(
     tilt_limit = jnp.asarray(options.tilt_limit, accel_x.dtype)
     desired = tuple(
         _trig.stored(jnp.clip(angle, -tilt_limit, tilt_limit))  # read by the filter, the loops and the output
-        for angle in _desired_angles(virtual_x, virtual_y, reference.position[3])
+        for angle in _desired_angles(virtual_x, virtual_y, axis_references[3].position)
     )
 
     # Desired roll and pitch with their derivatives (NOTES.md section 4).
     if options.attitude_derivatives == "filter":
         omega, zeta = options.filter_frequency, options.filter_damping
         filter_accel = [
-            omega**2 * (desired[j] - state.filter_angle[j]) - 2.0 * zeta * omega * state.filter_rate[j] for j in range(2)
+            omega**2 * (desired[j] - filter_angle[j]) - 2.0 * zeta * omega * filter_rate[j] for j in range(2)
         ]
-        attitude_refs = [(state.filter_angle[j], state.filter_rate[j], filter_accel[j]) for j in range(2)]
+        attitude_refs = [(filter_angle[j], filter_rate[j], filter_accel[j]) for j in range(2)]
     else:
         zero = jnp.zeros_like(desired[0])
         filter_accel = [zero, zero]
         attitude_refs = [(desired[j], zero, zero) for j in range(2)]
-    attitude_refs.append((reference.position[3], reference.velocity[3], reference.acceleration[3]))
+    attitude_refs.append(tuple(axis_references[3]))
 
     # Attitude loops, eqs. (36)-(38).
     attitude_axes = [axis_law(3 + j, *attitude_refs[j]) for j in range(3)]
-    rate = q_dot[3:]
+    rate = plant.velocity[3:]  # an array slice, not q_dot[3:]: XLA fuses the products of the scalars differently
     coupling, input_gain = model.coupling(), model.input_gain()
     rate_products = (rate[1] * rate[2], rate[0] * rate[2], rate[0] * rate[1])
     torques = [(attitude_axes[j][2] - coupling[j] * rate_products[j]) / input_gain[j] for j in range(3)]
@@ -248,16 +247,16 @@ def control(
     error = [z for z, _, _ in position_axes + attitude_axes]
     surface = [s for _, s, _ in position_axes + attitude_axes]
     if options.k_estimate == "oracle":
-        k_estimate = [state.k_integral[i] for i in range(6)]
-        k_integral_rate = [true_disturbance[i] - state.disturbance_estimate[i] for i in range(6)]
+        k_estimate = k_integral
+        k_integral_rate = [d - d_hat for d, d_hat in zip(components(true_disturbance), disturbance_estimate)]
     else:
         # s_dot = -z - lambda_{i+1} e_{i+1} - eps sat - (k + c_{i+1}) s + (d - D_hat) along the loop,
         # so K = s - s(0) + int (z + lambda_{i+1} e_{i+1} + eps sat + (k + c_{i+1}) s) dt; the
         # integrator holds K - s, started at -s(0) (``init_controller``), so s(0) is not carried.
-        k_estimate = [surface[i] + state.k_integral[i] for i in range(6)]
+        k_estimate = [surface[i] + k_integral[i] for i in range(6)]
         k_integral_rate = [
             error[i]
-            + g.lambda_next * state.surface_integral[i]
+            + g.lambda_next * surface_integral[i]
             + g.epsilon * saturation(surface[i] / g.delta)
             + (g.k + g.c_next) * surface[i]
             for i, g in enumerate(axis_gains)

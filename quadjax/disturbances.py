@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import _trig
+from quadjax.tree import components, unstack
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")
 
@@ -113,13 +114,9 @@ def _axis_part(d: Disturbance, t: jnp.ndarray):
     )
 
 
-def _axis(disturbance: Disturbance, i: int) -> Disturbance:
-    return Disturbance(*(field[i] for field in disturbance[:-1]), disturbance.noise_hold)
-
-
 def deterministic_part(disturbance: Disturbance, t: jnp.ndarray) -> jnp.ndarray:
     """D(t) without the noise term, (6,); axis by axis on scalars (see ``simulate``)."""
-    return jnp.stack([_axis_part(_axis(disturbance, i), t) for i in range(6)])
+    return jnp.stack([_axis_part(axis, t) for axis in unstack(disturbance)])
 
 
 def _steps_per_sample(hold: jnp.ndarray, dt: jnp.ndarray) -> jnp.ndarray:
@@ -158,7 +155,8 @@ def noise_changes(disturbance: Disturbance, step: jnp.ndarray, dt: jnp.ndarray) 
 
 def disturbance_with_noise(disturbance: Disturbance, t: jnp.ndarray, noise: jnp.ndarray) -> jnp.ndarray:
     """Total disturbance D(t), (6,), given the held noise sample w (6,), eq. (40)-(45)."""
-    return jnp.stack([_axis_part(_axis(disturbance, i), t) + disturbance.noise_std[i] * noise[i] for i in range(6)])
+    axes = unstack(disturbance)
+    return jnp.stack([_axis_part(axis, t) + axis.noise_std * w for axis, w in zip(axes, components(noise))])
 
 
 def disturbance_at(disturbance: Disturbance, key: jax.Array, step: jnp.ndarray, dt: jnp.ndarray) -> jnp.ndarray:

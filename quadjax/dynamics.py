@@ -13,6 +13,7 @@ import jax.numpy as jnp
 
 from quadjax import _trig
 from quadjax.params import Vehicle
+from quadjax.tree import components
 
 
 class PlantState(NamedTuple):
@@ -56,12 +57,11 @@ def plant_acceleration(
     Written axis by axis on scalars and assembled once, so that under ``vmap`` nothing is
     concatenated or transposed between the axes.
     """
-    q = state.position
+    q, d, inputs = components(state.position), components(disturbance), components(inputs)
     u_x, u_y, tilt = _thrust_direction(q[3], q[4], q[5])
     thrust_per_mass = inputs[0] / vehicle.mass
     a, b = vehicle.coupling(), vehicle.input_gain()
-    rate = state.velocity[3:]
-    d = disturbance
+    rate = state.velocity[3:]  # an array slice, as in control.control (XLA fuses the products differently otherwise)
     return jnp.stack(
         [
             u_x * thrust_per_mass + d[0],

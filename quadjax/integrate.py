@@ -7,7 +7,7 @@ from typing import Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax.tree import tied_to
+from quadjax.tree import components, tied_to
 
 # The classical Runge-Kutta tableau: node c_i (also the a_{i,i-1} that scales the previous
 # stage) and weight 6 b_i of stages 1-4.
@@ -43,8 +43,8 @@ def packing(y):
     def unpack(packed):
         parts = [None] * len(leaves)
         for group, array in zip(groups, packed):
-            for row, i in enumerate(group):
-                parts[i] = array[row]
+            for i, row in zip(group, components(array)):
+                parts[i] = row
         return jax.tree_util.tree_unflatten(treedef, parts)
 
     return pack, unpack

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from quadjax import _trig
+from quadjax.tree import unstack
 
 
 class Reference(NamedTuple):
@@ -54,7 +55,7 @@ def reference_at(reference: Reference, t: jnp.ndarray) -> ReferenceSample:
     Axis by axis on scalars, assembled once: under ``vmap`` nothing is then computed on a
     (batch, 4) block (see ``simulate``).
     """
-    axes = [_axis_at(*(field[i] for field in reference), t) for i in range(4)]
+    axes = [_axis_at(*axis, t) for axis in unstack(reference)]
     return ReferenceSample(*(jnp.stack(values) for values in zip(*axes)))
 
 

@@ -43,7 +43,7 @@ from quadjax.disturbances import has_noise, noise_period
 from quadjax.integrate import INTEGRATORS, packing
 from quadjax.params import Vehicle
 from quadjax.rollout import SimulationOptions, Timing, TrajectorySample, make_timing  # noqa: F401  (public names)
-from quadjax.tree import broadcast, tied_to
+from quadjax.tree import broadcast, components, tied_to
 
 # Rollouts simulated together in one time loop. Each step runs a few hundred fused loops over
 # the batch, each reading a few of the ~300 per-rollout arrays of the step; batches of ~1000
@@ -181,7 +181,7 @@ def _split(tree):
     the step is elementwise over the batch: no leaf is a (batch, 6) block that XLA would have to
     transpose or slice across.
     """
-    split = lambda x: x if isinstance(x, Columns) or not jnp.ndim(x) else [x[i] for i in range(x.shape[0])]
+    split = lambda x: x if isinstance(x, Columns) or not jnp.ndim(x) else components(x)
     return jax.tree_util.tree_map(split, tree, is_leaf=lambda x: isinstance(x, Columns))
 
 

@@ -10,6 +10,27 @@ import jax.numpy as jnp
 import numpy as np
 
 
+def components(x) -> list:
+    """The k entries of a (k, ...) array along its first axis, as k arrays of shape (...).
+
+    The same slices as ``[x[i] for i in range(k)]`` (the compiled program is the same), in one
+    ``lax.split`` and k squeezes: under ``vmap`` that is cheaper to trace than k NumPy-style
+    indexings. Its transpose (reverse mode) is one concatenation rather than k padded
+    cotangents added up, a smaller program (``benchmarks/README.md``, session 24).
+    """
+    x = jnp.asarray(x)
+    return [jax.lax.squeeze(part, (0,)) for part in jax.lax.split(x, (1,) * x.shape[0])]
+
+
+def unstack(tree) -> list:
+    """A pytree of (k, ...) leaves as k pytrees, entry i with the leaves ``leaf[i]`` (by
+    ``components``); a 0-d leaf, common to the k entries (``Gains.delta``), is in each."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    count = next(jnp.shape(x)[0] for x in leaves if jnp.ndim(x))
+    parts = [components(x) if jnp.ndim(x) else [x] * count for x in leaves]
+    return [jax.tree_util.tree_unflatten(treedef, [p[i] for p in parts]) for i in range(count)]
+
+
 def stack(trees):
     """Stack pytrees of identical structure along a new leading axis (jax arrays)."""
     return jax.tree_util.tree_map(lambda *leaves: jnp.stack(leaves), *trees)
