@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from quadjax import effects as fx
-from quadjax.control import ControllerOptions, ControllerState, ControlOutput, Gains, control, init_controller
+from quadjax.control import ControllerOptions, ControllerState, ControlOutput, Gains, control, start_controller
 from quadjax.disturbances import Disturbance
 from quadjax.dynamics import PlantState, plant_derivative
 from quadjax.params import Vehicle
@@ -96,9 +96,8 @@ def initial_state(
     dtype = jnp.result_type(float)
     plant = PlantState(jnp.asarray(scenario.initial_position, dtype), jnp.asarray(scenario.initial_velocity, dtype))
     sample = reference_at(scenario.reference, jnp.zeros((), dtype))
-    controller = init_controller(model, gains, options, plant, sample)
+    controller, first = start_controller(model, gains, options, plant, sample)
     if not effect_options.active:
         return ClosedLoopState(plant, controller)
-    first = control(model, gains, options, plant, controller, sample, jnp.zeros(6, dtype)).inputs
     vehicle = model if plant_vehicle is None else plant_vehicle
-    return ClosedLoopState(plant, controller, fx.init_state(effects, effect_options, vehicle, model, first, dtype))
+    return ClosedLoopState(plant, controller, fx.init_state(effects, effect_options, vehicle, model, first.inputs, dtype))

@@ -178,16 +178,21 @@ def control(
     state: ControllerState,
     reference: ReferenceSample,
     true_disturbance: jnp.ndarray,
+    start: bool = False,
 ) -> ControlOutput:
     """The full cascade at one instant: inputs U_1..U_4 and the controller's state derivative.
 
     model: the controller's (nominal) vehicle, which may differ from the simulated plant.
     true_disturbance: (6,) the simulator's D; read only when ``k_estimate == "oracle"``.
+    start: the instant t = 0, where the command filter starts at rest at this instant's commanded
+        roll and pitch (NOTES.md section 4; ``start_controller``): the state's filter is not read.
 
     The law runs axis by axis on scalars and the (6,) outputs are assembled at the end: under
     ``vmap`` every intermediate is then one array over the batch, with no concatenation or
     transposition between the axes (see ``simulate``).
     """
+    if start:
+        state = state._replace(filter_rate=jnp.zeros_like(state.filter_rate))  # its angle is set below
     # Every vector as its scalar entries, each split off once (``tree.components``).
     q, q_dot = components(plant.position), components(plant.velocity)
     axis_gains = unstack(gains)  # six Gains of scalars
@@ -224,6 +229,8 @@ def control(
     # Desired roll and pitch with their derivatives (NOTES.md section 4).
     if options.attitude_derivatives == "filter":
         omega, zeta = options.filter_frequency, options.filter_damping
+        if start:
+            filter_angle = list(desired)
         filter_accel = [
             omega**2 * (desired[j] - filter_angle[j]) - 2.0 * zeta * omega * filter_rate[j] for j in range(2)
         ]
@@ -275,24 +282,26 @@ def control(
     return ControlOutput(inputs, derivative, surface_vector, jnp.stack(desired), jnp.stack(k_estimate))
 
 
-def init_controller(
+def start_controller(
     model: Vehicle, gains: Gains, options: ControllerOptions, plant: PlantState, reference: ReferenceSample
-) -> ControllerState:
-    """Controller state at t = 0: integrals and D_hat zero, the command filter at the first
-    commanded angle (NOTES.md section 4), and the measured K's integrator at -s(0) (K(0) = 0)."""
+) -> tuple[ControllerState, ControlOutput]:
+    """The controller's state at t = 0 and the law's output there, from one call of the law:
+    integrals and D_hat zero, the command filter at rest at the first commanded angle (NOTES.md
+    section 4), and the measured K's integrator at -s(0) (K(0) = 0)."""
     dtype = plant.position.dtype
     zeros6, zeros2 = jnp.zeros(6, dtype), jnp.zeros(2, dtype)
     blank = ControllerState(zeros6, zeros6, zeros6, zeros6, zeros2, zeros2)
-    first = control(model, gains, options, plant, blank, reference, zeros6)
-    with_filter = blank._replace(filter_angle=first.desired_attitude.astype(dtype))
+    first = control(model, gains, options, plant, blank, reference, zeros6, start=True)
+    state = blank._replace(filter_angle=first.desired_attitude.astype(dtype))
     if options.k_estimate == "oracle":
-        return with_filter
+        return state, first
     # The measured K = s + k_integral is zero at t = 0 (NOTES.md section 2): k_integral = -s(0),
-    # with s(0) against the filter started above. Only the roll and pitch surfaces read the
-    # filter: theirs, eq. (18) with e_i = 0 and the filter at rest, replace the first call's.
-    surface = first.surface
-    if options.attitude_derivatives == "filter":
-        at_rest = [sliding_surface(gains.c_i[3 + j], gains.lambda_i[3 + j], plant.position[3 + j] - with_filter.filter_angle[j],
-                                   plant.velocity[3 + j] - with_filter.filter_rate[j], zeros6[3 + j]) for j in range(2)]
-        surface = jnp.concatenate([surface[:3], jnp.stack(at_rest), surface[5:]])
-    return with_filter._replace(k_integral=-surface)
+    # s(0) against the filter at rest.
+    return state._replace(k_integral=-first.surface), first
+
+
+def init_controller(
+    model: Vehicle, gains: Gains, options: ControllerOptions, plant: PlantState, reference: ReferenceSample
+) -> ControllerState:
+    """Controller state at t = 0 (``start_controller``)."""
+    return start_controller(model, gains, options, plant, reference)[0]
