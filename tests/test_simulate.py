@@ -140,7 +140,7 @@ def test_second_call_does_not_recompile(monkeypatch):
     timing, options = short_run(0.01)
     traced = []
     law = closed_loop.control
-    counted = lambda *args: traced.append(1) or law(*args)
+    counted = lambda *args, **kwargs: traced.append(1) or law(*args, **kwargs)
     monkeypatch.setattr(closed_loop, "control", counted)
     monkeypatch.setattr(control_module, "control", counted)
     q.simulate_batch(stack(*gains), stack(*scenarios), SEEDS, V, V, timing, options)
