@@ -259,7 +259,7 @@ def control(
     else:
         # s_dot = -z - lambda_{i+1} e_{i+1} - eps sat - (k + c_{i+1}) s + (d - D_hat) along the loop,
         # so K = s - s(0) + int (z + lambda_{i+1} e_{i+1} + eps sat + (k + c_{i+1}) s) dt; the
-        # integrator holds K - s, started at -s(0) (``init_controller``), so s(0) is not carried.
+        # integrator holds K - s, started at -s(0) (``start_controller``), so s(0) is not carried.
         k_estimate = [surface[i] + k_integral[i] for i in range(6)]
         k_integral_rate = [
             error[i]
@@ -298,10 +298,3 @@ def start_controller(
     # The measured K = s + k_integral is zero at t = 0 (NOTES.md section 2): k_integral = -s(0),
     # s(0) against the filter at rest.
     return state._replace(k_integral=-first.surface), first
-
-
-def init_controller(
-    model: Vehicle, gains: Gains, options: ControllerOptions, plant: PlantState, reference: ReferenceSample
-) -> ControllerState:
-    """Controller state at t = 0 (``start_controller``)."""
-    return start_controller(model, gains, options, plant, reference)[0]

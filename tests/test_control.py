@@ -17,7 +17,7 @@ import quadjax as q
 from conftest import PRESETS, as_floats, jit_rollout, preset, scenario, short_run, stack
 from quadjax.closed_loop import ClosedLoopState, closed_loop_derivative
 from quadjax.control import (ControllerOptions, ControllerState, commanded_acceleration, control, desired_attitude,
-                            init_controller)
+                            start_controller)
 from quadjax.dynamics import PlantState, plant_acceleration, thrust_direction
 from quadjax.references import reference_at
 
@@ -237,14 +237,18 @@ def test_integrator_rates(controller, k_estimate, rng, x64):
 @pytest.mark.parametrize("controller", PRESETS)
 def test_k_estimate_starts_at_zero(controller, k_estimate, rng, x64):
     """K(0) = 0 either way: the measured K = s + k_integral starts from k_integral = -s(0)
-    (NOTES.md section 2), the oracle's integral from 0, away from the reference too."""
+    (NOTES.md section 2), the oracle's integral from 0, away from the reference too. The law's
+    output at the start (``start=True``, the filter at rest inside it) is the law's output on the
+    started state: the same inputs (the effects' first inputs) and surfaces."""
     gains, options = preset(controller), ControllerOptions(k_estimate=k_estimate)
     for _ in range(3):
         sample = reference_at(q.spiral(), jnp.asarray(rng.uniform(0, 60)))
         plant, _ = _random_closed_loop_state(rng, sample, scale=0.2)
-        ctrl = init_controller(V, gains, options, plant, sample)
+        ctrl, first = start_controller(V, gains, options, plant, sample)
         out = control(V, gains, options, plant, ctrl, sample, jnp.zeros(6))
         np.testing.assert_allclose(out.k_estimate, 0.0, atol=1e-12)
+        np.testing.assert_allclose(first.inputs, out.inputs, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(first.surface, out.surface, rtol=1e-12, atol=1e-12)
         assert np.max(np.abs(np.asarray(out.surface))) > 1e-3  # s(0) itself is not zero here
 
 
