@@ -19,6 +19,7 @@ Step k (t_k = k dt, k = 0..n_steps-1):
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import NamedTuple
 
@@ -34,7 +35,7 @@ from quadjax.integrate import INTEGRATORS
 from quadjax.metrics import MetricWindows, ReportMetrics, Sample
 from quadjax.params import Vehicle
 from quadjax.references import reference_at
-from quadjax.tree import register_options
+from quadjax.tree import components, register_options
 
 DIVERGENCE_POSITION_ERROR = 10.0
 """m: the default fly-away bound. Ten times the 1 m hover step and twice the ellipse's 5 m
@@ -176,9 +177,16 @@ def accumulator(options: SimulationOptions):
     return options.metrics.accumulator(options.step_axis)
 
 
-def _finite_sum(tree) -> jnp.ndarray:
-    """True when every leaf is finite (NaN and inf propagate through one sum: a single reduction)."""
-    return jnp.isfinite(sum(jnp.sum(x) for x in jax.tree_util.tree_leaves(tree)))
+def _all_finite(tree) -> jnp.ndarray:
+    """True when every leaf is finite. Per leaf, NaN and inf propagate through the sum of its
+    entries, written as scalar additions (``tree.components``): a ``jnp.sum`` of a rollout's (6,)
+    vector, under ``vmap`` a (N, 6) reduction, is handed by XLA:CPU to YNNPACK, a library call
+    per leaf and step (the nominal step 0.97 x its time without them, benchmarks/README.md,
+    session 25)."""
+    return functools.reduce(
+        jnp.logical_and,
+        [jnp.isfinite(sum(components(jnp.ravel(x))) if jnp.ndim(x) else x) for x in jax.tree_util.tree_leaves(tree)],
+    )
 
 
 def init(p: Params, dt, options: SimulationOptions) -> Carry:
@@ -257,7 +265,7 @@ def finish_step(carry: Carry, step, p: Params, dt, options: SimulationOptions, p
     # The new position against the step's reference at t_k: a reference moves << the bound in dt.
     bound = jnp.asarray(options.divergence_position_error, plant.position.dtype)
     away = jnp.sum((proposed.plant.position[:3] - out.reference.position[:3]) ** 2) > bound**2
-    bad = ~_finite_sum((proposed, commanded, out.applied)) | (tilt_cosine(proposed.plant.position[3:]) <= 0.0) | away
+    bad = ~_all_finite((proposed, commanded, out.applied)) | (tilt_cosine(proposed.plant.position[3:]) <= 0.0) | away
     diverged = carry.diverged | bad
     keep = lambda old, new: jnp.where(diverged, old, new)
     saved = TrajectorySample(
