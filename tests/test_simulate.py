@@ -7,7 +7,6 @@ trajectory every 50 steps) so that ``simulate_batch``, ``simulate_flat`` and the
 from __future__ import annotations
 
 import dataclasses
-import importlib
 
 import jax
 import jax.numpy as jnp
@@ -16,6 +15,7 @@ import numpy as np
 import quadjax as q
 from quadjax import closed_loop
 from quadjax import control as control_module
+from quadjax.rollout import _all_finite as finiteness_check  # the test file has its own NumPy _all_finite
 from conftest import as_floats, assert_tree_allclose, index, jit_rollout, preset, scenario, short_run, stack
 
 V = q.PAPER_VEHICLE
@@ -195,15 +195,14 @@ def test_divergence_is_flagged_and_isolated():
 def test_the_finiteness_check_sees_each_entry_of_each_leaf():
     """``rollout._all_finite`` (the divergence rule's check, a sum of scalars per leaf): one NaN or
     infinity anywhere, in a vector or a 0-d leaf, makes it false; under ``vmap`` row by row."""
-    check = importlib.import_module("quadjax.rollout")._all_finite
     tree = (jnp.ones(6), jnp.zeros(()), jnp.arange(4.0))
-    assert bool(check(tree))
+    assert bool(finiteness_check(tree))
     for leaf, entry, bad in ((0, 5, jnp.nan), (2, 0, -jnp.inf), (1, None, jnp.inf)):
         broken = list(tree)
         broken[leaf] = jnp.asarray(bad) if entry is None else broken[leaf].at[entry].set(bad)
-        assert not bool(check(tuple(broken)))
+        assert not bool(finiteness_check(tuple(broken)))
     rows = (jnp.ones((3, 6)).at[1, 2].set(jnp.nan), jnp.zeros(3).at[2].set(jnp.inf))
-    np.testing.assert_array_equal(np.asarray(jax.vmap(check)(rows)), [True, False, False])
+    np.testing.assert_array_equal(np.asarray(jax.vmap(finiteness_check)(rows)), [True, False, False])
 
 
 def test_zero_attitude_derivatives_diverge_and_are_flagged():
