@@ -282,7 +282,11 @@ def finish_step(carry: Carry, step, p: Params, dt, options: SimulationOptions, p
         state=jax.tree_util.tree_map(keep, carry.state, proposed),
         metrics=jax.tree_util.tree_map(keep, carry.metrics, updated),
         diverged=diverged,
-        divergence_time=jnp.where(bad & ~carry.diverged, t + dt, carry.divergence_time),
+        # On ``diverged``, not ``bad`` (the same value here): the keep selects above already need
+        # ``diverged`` stored, while a second reader of ``bad`` made XLA recompute the whole test
+        # (the new state, its finiteness, tilt and distance) in a loop of its own, about 3 % of the
+        # nominal step (benchmarks/README.md, session 27).
+        divergence_time=jnp.where(diverged & ~carry.diverged, t + dt, carry.divergence_time),
     )
     return new, saved
 
