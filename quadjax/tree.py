@@ -14,12 +14,13 @@ def components(x) -> list:
     """The k entries of a (k, ...) array along its first axis, as k arrays of shape (...).
 
     The same slices as ``[x[i] for i in range(k)]`` (the compiled program is the same), in one
-    ``lax.split`` and k squeezes: under ``vmap`` that is cheaper to trace than k NumPy-style
-    indexings. Its transpose (reverse mode) is one concatenation rather than k padded
-    cotangents added up, a smaller program (``benchmarks/README.md``, session 24).
+    ``unstack``: one operation to trace, where k NumPy-style indexings are 2k and the ``lax.split``
+    with k squeezes used before was k + 1 and, under ``vmap``, often k transposes more (the
+    default simulate program: 6,119 traced operations then, 4,967 now, the same optimised HLO).
+    Its transpose (reverse mode) is one ``stack`` rather than k padded cotangents added up, a
+    smaller program (``benchmarks/README.md``, sessions 24 and 28).
     """
-    x = jnp.asarray(x)
-    return [jax.lax.squeeze(part, (0,)) for part in jax.lax.split(x, (1,) * x.shape[0])]
+    return list(jnp.unstack(jnp.asarray(x)))
 
 
 def unstack(tree) -> list:
