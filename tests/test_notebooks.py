@@ -24,11 +24,15 @@ import pytest
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 
 
+def code_cells(path: Path) -> list[str]:
+    """The source of each code cell of the notebook at ``path``, in order."""
+    return ["".join(c["source"]) for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
+
+
 def run_notebook(path: Path) -> dict:
-    cells = json.loads(path.read_text())["cells"]
     namespace = {"__name__": "__notebook__"}
-    for n, cell in enumerate(c for c in cells if c["cell_type"] == "code"):
-        exec(compile("".join(cell["source"]), f"{path.name}[cell {n}]", "exec"), namespace)
+    for n, source in enumerate(code_cells(path)):
+        exec(compile(source, f"{path.name}[cell {n}]", "exec"), namespace)
     return namespace
 
 
@@ -124,7 +128,7 @@ def _keyword_sets(call, assigned):
 def test_notebook_code_matches_the_library(path):
     """Without running the notebook: its cells parse, its imports resolve, the library names it uses
     exist, its calls of library functions bind to their signatures, and the files it names exist."""
-    sources = ["".join(c["source"]) for c in json.loads(path.read_text())["cells"] if c["cell_type"] == "code"]
+    sources = code_cells(path)
     assert sources, "a notebook without code"
     trees = [ast.parse(source, f"{path.name}[cell {n}]") for n, source in enumerate(sources)]
     modules: dict = {}
