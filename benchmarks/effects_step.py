@@ -2,9 +2,18 @@
 
 All variants are compiled in one process first; then their runs alternate (the order reversed
 every other round), and the report gives each one's fastest run and the median of its paired
-ratios to the nominal program. On a shared, drifting machine two processes running the same
-program differ by 5-13 %; runs a second apart in one process do not (benchmarks/README.md,
-session 16).
+ratios to the nominal program, and the ratio of the fastest runs. On a shared, drifting machine
+two processes running the same program differ by 5-13 %; runs a second apart in one process do
+not (benchmarks/README.md, session 16). Brief slowdowns still hit single runs: over six runs in
+one hour of a slow phase the study's effects read 1.53-1.93 as the median paired ratio and
+1.56-1.85 as the ratio of the fastest runs (session 29), so both are reported; only many runs
+settle a few %.
+
+XLA:CPU runs the one device with a one-thread pool (``PJRT_NPROC=1``, unless it is set): each
+device of a study or sweep has one core (``quadjax.use_all_cores``), and with XLA's default pool
+of one thread per core the step spends as much CPU time handing its small loops between the two
+threads as running them (the nominal step 870 us of CPU at N = 1,024 against 507 with one thread,
+session 29; ``bench_throughput.py`` does the same).
 
 Workload: hover_d6 with IAIBSMC's hover gains, ``simulate_rollouts`` at dt = 1 ms on one device,
 N rollouts of ``--steps`` steps, the reference and the gains held once as the study holds them
@@ -25,9 +34,11 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
+os.environ.setdefault("PJRT_NPROC", "1")  # before JAX starts: see the docstring
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
@@ -90,11 +101,11 @@ def main() -> None:
             seconds[name].append(time.process_time() - start)
     base = np.asarray(seconds[names[0]])
     print(f"\nN = {n}, {steps} steps, {args.pairs} alternating rounds; CPU us per step; jax {jax.__version__}, "
-          f"{os.cpu_count()} CPUs, {len(jax.devices())} device(s)")
-    print(f"| program | fastest us/step | median ratio to {names[0]} |\n|---|---:|---:|")
+          f"{os.cpu_count()} CPUs, {len(jax.devices())} device(s), PJRT_NPROC={os.environ['PJRT_NPROC']}")
+    print(f"| program | fastest us/step | median paired ratio to {names[0]} | ratio of the fastest runs |\n|---|---:|---:|---:|")
     for name in names:
         ratio = np.median(np.asarray(seconds[name]) / base)
-        print(f"| {name} | {min(seconds[name]) / steps * 1e6:.1f} | {ratio:.3f} |")
+        print(f"| {name} | {min(seconds[name]) / steps * 1e6:.1f} | {ratio:.3f} | {min(seconds[name]) / base.min():.3f} |")
 
 
 if __name__ == "__main__":
