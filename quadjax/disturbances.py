@@ -23,7 +23,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from quadjax import _trig
+from quadjax import _random, _trig
 from quadjax.tree import components, unstack
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")
@@ -132,7 +132,7 @@ def white_noise(key: jax.Array, step: jnp.ndarray, dt: jnp.ndarray, hold: jnp.nd
     and the step index, so it is reproducible and needs no state in the scan carry.
     """
     interval = step // _steps_per_sample(hold, dt)
-    return jax.random.normal(jax.random.fold_in(key, interval), (6,), dtype=jnp.result_type(dt))
+    return _random.normal(jax.random.fold_in(key, interval), 6, jnp.result_type(dt))  # jax.random.normal's numbers
 
 
 def noise_period(disturbance: Disturbance, dt: jnp.ndarray) -> jnp.ndarray:

@@ -152,7 +152,12 @@ class Held(NamedTuple):
 
 def wind_noise(key: jax.Array, step, dt, hold: int) -> jnp.ndarray:
     """Unit-intensity white noise for the Dryden filters over step k, (3,): a standard normal
-    sample per hold interval of ``hold`` steps, scaled by 1 / sqrt(hold dt) (``key``: ``effects_key``)."""
+    sample per hold interval of ``hold`` steps, scaled by 1 / sqrt(hold dt) (``key``: ``effects_key``).
+
+    ``jax.random.normal`` itself, not ``quadjax._random.normal`` (the same normals, cheaper to
+    compile): XLA folds that normal's factor sqrt(2) into this scale, which it cannot do with the
+    normal drawn value by value, so there a third of the samples differ in their last bit, and the
+    study's step measured 1.01-1.03 x its time (benchmarks/README.md, session 29)."""
     sample = jax.random.normal(jax.random.fold_in(jax.random.fold_in(key, 0), step // hold), (3,), dtype=jnp.result_type(dt))
     return sample / jnp.sqrt(hold * dt)
 

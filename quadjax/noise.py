@@ -11,9 +11,9 @@ rollout's carry and advances once per 32-bit word, and each pair of uniforms bec
   2^128 - 1, passes BigCrush and PractRand, and uses only 32-bit shifts, xors, rotations and
   multiplications, which vectorise over the rollouts. ``tests/test_noise.py`` checks it against
   the authors' reference outputs.
-- Seed: 128 random bits of the rollout's key (threefry, ``jax.random.bits``): streams of
-  different keys are independent draws of the state, so a rollout's noise depends on its key
-  alone, not on its batch, chunk or device.
+- Seed: 128 random bits of the rollout's key (``jax.random.bits``' threefry words, drawn by
+  ``quadjax._random``): streams of different keys are independent draws of the state, so a
+  rollout's noise depends on its key alone, not on its batch, chunk or device.
 - Normals: Box-Muller, (r cos a, r sin a) with r = sqrt(-2 ln u1), a = 2 pi u2, from uniforms
   u = (24 random bits + 1/2) / 2^24 in (0, 1): exact in float32, never 0 or 1, so |z| <= 5.9.
 
@@ -28,7 +28,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from quadjax import _trig
+from quadjax import _random, _trig
 
 STATE_WORDS = 4
 """32-bit words of a generator's state."""
@@ -40,7 +40,7 @@ def _rotate_left(x, bits: int):
 
 def seed(key: jax.Array) -> jnp.ndarray:
     """A generator's state from a key: (4,) uint32 (never all zero: xoshiro's one fixed point)."""
-    state = jax.random.bits(key, (STATE_WORDS,), jnp.uint32)
+    state = _random.bits(key, STATE_WORDS)
     return state.at[0].set(jnp.where(jnp.all(state == 0), jnp.uint32(1), state[0]))
 
 

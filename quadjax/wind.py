@@ -48,6 +48,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from quadjax import _random
+
 FOOT = 0.3048  # m
 KNOT = 1852.0 / 3600.0  # m/s
 W20_KNOTS = {"light": 15.0, "moderate": 30.0, "severe": 45.0}
@@ -161,7 +163,7 @@ def propagate(state: jnp.ndarray, noise: jnp.ndarray, tc: jnp.ndarray, tau) -> j
 def stationary_state(key: jax.Array, tc: jnp.ndarray, dtype=None) -> jnp.ndarray:
     """A draw from the filters' stationary distribution: x_u ~ N(0, 1); for v and w, x1 and x2
     are independent with variances 1 / (4 T) and 1 / (4 T^3)."""
-    z = jax.random.normal(key, (N_STATES,), dtype=dtype or jnp.result_type(float))
+    z = _random.normal(key, N_STATES, dtype or jnp.result_type(float))
     t_v, t_w = tc[1], tc[2]
     std = jnp.stack([jnp.ones_like(t_v), 0.5 / jnp.sqrt(t_v), 0.5 / t_v**1.5, 0.5 / jnp.sqrt(t_w), 0.5 / t_w**1.5])
     return z * std

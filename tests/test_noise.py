@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from quadjax import noise
+from quadjax import _random, noise
 
 # (start state, first outputs, state after them): the authors' C code, as published by
 # independent ports of it.
@@ -82,7 +82,7 @@ def test_normals_are_box_muller_of_the_words_and_standard_normal():
 def test_seeds_differ_by_key_and_avoid_the_zero_state(monkeypatch):
     states = np.asarray(jax.vmap(noise.seed)(KEYS))
     assert len({tuple(s) for s in states}) == len(KEYS)
-    monkeypatch.setattr(jax.random, "bits", lambda key, shape, dtype: jnp.zeros(shape, dtype))
+    monkeypatch.setattr(_random, "bits", lambda key, count: jnp.zeros(count, jnp.uint32))
     np.testing.assert_array_equal(np.asarray(noise.seed(KEYS[0])), [1, 0, 0, 0])
 
 
