@@ -7,9 +7,11 @@ that loop unless k is 1 or 8 (one 256-bit vector a rollout): at N = 1,024, 1.8-3
 k = 6 and 1.2-2.0 for k = 2-5 and 12, against 0.7 for k = 1 and 1.0 for k = 8
 (benchmarks/README.md, session 29). The simulator draws the disturbance noise
 (6,) in every program, and with effects the wind's initial filter states (5,) and the sensors'
-stream seed (4 words): drawn here, the default simulate program compiles in about 0.9 x the XLA
-time, the tuning gradient in 0.87 x. (The wind's noise, (3,), keeps ``jax.random.normal``: see
-``effects.wind_noise``.)
+stream seed (4 words). Drawn here, the default simulate program compiles in about 0.9 x the XLA
+time (the study's chunk 0.92 x and the tuning gradient 0.87 x at XLA's default small-loop
+threshold; about as before at the 1 MiB that ``quadjax.use_all_cores`` sets, where XLA compiles
+the threefry loops as single kernels). The wind's noise, (3,), keeps ``jax.random.normal``: see
+``effects.wind_noise``.
 
 With JAX's default ``jax_threefry_partitionable``, value j of the vector is the threefry-2x32
 hash of the counter (0, j) under the key, its two output words xor'ed, and a normal is that word
