@@ -38,8 +38,15 @@ them; with two devices each thread has a device's loops to run. So the single-de
 two-process runs use one thread (one extra single-device run shows XLA's default), and the
 two-device runs XLA's default pool. ``--threads 1|all`` forces one setting for every run.
 
+With ``--baseline DIR`` (another checkout of quadjax, e.g. ``git worktree add /tmp/base
+c2fa7cc``, the code issue 9 was filed against) the 1-device and 2-device runs are made by both
+trees in turn, ``--pairs`` times each, the same worker (this file) importing quadjax from each
+tree, with the same environment; the report adds the median of the paired ratios, this tree's
+rate over the baseline's. That ratio is about the code, where the rates follow the machine.
+
     .venv/bin/python benchmarks/bench_throughput.py                       # ~3 minutes
     .venv/bin/python benchmarks/bench_throughput.py --sizes 1000 --horizon 0.5 --no-memory-check
+    .venv/bin/python benchmarks/bench_throughput.py --baseline /tmp/base --pairs 2 --no-memory-check
 """
 
 from __future__ import annotations
@@ -111,8 +118,11 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
     xla_bytes = None if memory is None else int(
         memory.temp_size_in_bytes + memory.argument_size_in_bytes + memory.output_size_in_bytes
     )
-    columns = jax.device_put(q.simulate_flat.arguments(*args)[0])  # the arguments as simulate_flat passes them
-    run = lambda: jax.block_until_ready(compiled(*columns, options=options))
+    if hasattr(q.simulate_flat, "arguments"):
+        columns = jax.device_put(q.simulate_flat.arguments(*args)[0])  # the arguments as simulate_flat passes them
+        run = lambda: jax.block_until_ready(compiled(*columns, options=options))
+    else:  # a --baseline tree from before simulate_flat took its options as a traced argument
+        run = lambda: jax.block_until_ready(compiled(*args))
     start = time.perf_counter()
     metrics, _ = run()
     first_s = time.perf_counter() - start
@@ -144,12 +154,16 @@ def worker(n: int, n_steps: int, repeats: int, numpy_steps: int) -> dict:
         peak_rss_mib=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, xla_bytes=xla_bytes,
         diverged=diverged, mse_x=float(np.asarray(metrics["mse_x"])[0]), numpy_rate=numpy_rate,
         pjrt_nproc=os.environ.get("PJRT_NPROC", "default"), began=began, ended=ended, total_s=sum(wall),
+        quadjax=str(Path(q.__file__).resolve().parent.parent),
     )
 
 
-def spawn(n, n_steps, devices, repeats, numpy_steps, threads, barrier=None):
-    """Start one worker process; returns the Popen (its stdout carries one JSON line)."""
+def spawn(n, n_steps, devices, repeats, numpy_steps, threads, barrier=None, tree=None):
+    """Start one worker process (importing quadjax from ``tree``, default this checkout's);
+    returns the Popen (its stdout carries one JSON line)."""
     env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = os.pathsep.join([str(tree), env.get("PYTHONPATH", "")])
     if barrier:
         env["BENCH_BARRIER"] = str(barrier)
     flags = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith("--xla_force_host_platform_device_count")]
@@ -173,11 +187,11 @@ def collect(process) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
-def run_config(label, n, n_steps, devices, processes, args, threads) -> dict:
+def run_config(label, n, n_steps, devices, processes, args, threads, tree=None) -> dict:
     threads = args.threads or threads
-    label = f"{label}, {'1 thread' if threads == '1' else 'XLA threads'}"
+    label = f"{label}, {'1 thread' if threads == '1' else 'XLA threads'}" + (", baseline" if tree else "")
     if processes == 1:
-        result = collect(spawn(n, n_steps, devices, args.repeats, args.numpy_steps, threads))
+        result = collect(spawn(n, n_steps, devices, args.repeats, args.numpy_steps, threads, tree=tree))
     else:
         import tempfile
 
@@ -217,6 +231,48 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def baseline_runs(sizes, n_steps, args):
+    """The 1-device (one thread) and 2-device runs, each made by this tree and the baseline in
+    turn (the order swapped every other time), ``args.pairs`` times: (rows, {config: ratios})."""
+    configs = [("1 device", n, 1, "1") for n in sizes] + [("2 devices", n, 2, "all") for n in sizes]
+    rows, ratios = [], {}
+    for pair in range(args.pairs):
+        for index, (label, n, devices, threads) in enumerate(configs):
+            trees = (None, args.baseline.resolve())
+            done = {}
+            for tree in trees if (pair + index) % 2 == 0 else trees[::-1]:
+                done[tree] = run_config(label, n, n_steps, devices, 1, args, threads, tree=tree)
+                rows.append(done[tree])
+            ours, theirs = done[None], done[trees[1]]
+            ratios.setdefault((label, n), []).append((ours["rate_wall"] / theirs["rate_wall"], ours["rate_cpu"] / theirs["rate_cpu"]))
+    return rows, ratios
+
+
+def report_baseline(rows, ratios, args):
+    import jax
+    import numpy as np
+
+    lines = [
+        f"# Throughput against {args.baseline}, {datetime.date.today()}",
+        "",
+        f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; Python {platform.python_version()}, "
+        f"jax {jax.__version__}. Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics. "
+        f"This tree: {HERE.parent}; baseline: {args.baseline}. Load average at the end: {os.getloadavg()[0]:.2f}.",
+        "",
+        table(rows),
+        "",
+        "| run | N | this / baseline, wall rate (median of pairs) | per CPU-second | pairs |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    for (label, n), values in ratios.items():
+        wall, cpu = np.median(np.asarray(values), axis=0)
+        lines.append(f"| {label} | {n:,} | {wall:.2f} | {cpu:.2f} | {len(values)} |")
+    text = "\n".join(lines)
+    print("\n" + text)
+    if args.out:
+        Path(args.out).write_text(text + "\n")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sizes", default="1000,10000", help="comma-separated N")
@@ -232,6 +288,9 @@ def main(argv=None):
                         help="force the XLA:CPU pool of every run: PJRT_NPROC=1, or XLA's default (default: per run, see the docstring)")
     parser.add_argument("--no-devices", action="store_true", help="skip the 2-device and 2-process runs")
     parser.add_argument("--no-memory-check", action="store_true")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="another quadjax checkout: its 1- and 2-device runs alternate with this tree's")
+    parser.add_argument("--pairs", type=int, default=2, help="alternations of the two trees with --baseline")
     parser.add_argument("--out", help="also write the markdown report here")
     parser.add_argument("--worker", nargs=4, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -245,6 +304,10 @@ def main(argv=None):
     n_steps = int(round(args.horizon / DT))
     print(f"hover IAIBSMC, {args.scenario}, float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
     rows = []
+    if args.baseline:
+        rows, ratios = baseline_runs(sizes, n_steps, args)
+        report_baseline(rows, ratios, args)
+        return
     for n in sizes:
         rows.append(run_config("1 device", n, n_steps, 1, 1, args, "1"))
     if args.threads is None:
