@@ -10,6 +10,7 @@ from typing import Mapping
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.layout_engine import PlaceHolderLayoutEngine
 
 from quadjax.disturbances import AXES
 from quadjax.io import atomic_write_bytes
@@ -63,11 +64,19 @@ def save_figure(figure: Figure, path, dpi: int | None = None) -> Path:
     """Render ``figure`` as PNG (at ``dpi``, or the figure's own) and write it atomically to ``path``.
 
     The parent folder is created if needed. A failed write raises ``quadjax.errors.FilesystemError``
-    and leaves no partial PNG (``quadjax.io.atomic_write_bytes``).
+    and leaves no partial PNG (``quadjax.io.atomic_write_bytes``). A figure already laid out by
+    ``tight_layout`` loses the placeholder layout engine that call leaves behind (the axes stay
+    where they are).
     """
     path = Path(os.fspath(path))
     if path.parent != Path(""):
         path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(figure.get_layout_engine(), PlaceHolderLayoutEngine):
+        # ``tight_layout`` has placed the axes and left a placeholder engine, for which savefig
+        # draws the whole figure once without rendering before drawing it: the same pixels, at
+        # 1.35 x the CPU of one draw (benchmarks/README.md, session 30). Without an engine it
+        # draws once.
+        figure.set_layout_engine(None)
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", **({} if dpi is None else {"dpi": dpi}))
     atomic_write_bytes(path, buffer.getvalue())
