@@ -235,29 +235,40 @@ def baseline_runs(sizes, n_steps, args):
     """The 1-device (one thread) and 2-device runs, each made by this tree and the baseline in
     turn (the order swapped every other time), ``args.pairs`` times: (rows, {config: ratios})."""
     configs = [("1 device", n, 1, "1") for n in sizes] + [("2 devices", n, 2, "all") for n in sizes]
+    trees = (None, args.baseline.resolve())
     rows, ratios = [], {}
     for pair in range(args.pairs):
         for index, (label, n, devices, threads) in enumerate(configs):
-            trees = (None, args.baseline.resolve())
             done = {}
             for tree in trees if (pair + index) % 2 == 0 else trees[::-1]:
                 done[tree] = run_config(label, n, n_steps, devices, 1, args, threads, tree=tree)
+                if Path(done[tree]["quadjax"]) != (tree or HERE.parent):  # e.g. an installed quadjax ahead of PYTHONPATH
+                    raise SystemExit(f"the worker imported quadjax from {done[tree]['quadjax']}, not {tree or HERE.parent}")
                 rows.append(done[tree])
             ours, theirs = done[None], done[trees[1]]
             ratios.setdefault((label, n), []).append((ours["rate_wall"] / theirs["rate_wall"], ours["rate_cpu"] / theirs["rate_cpu"]))
     return rows, ratios
 
 
-def report_baseline(rows, ratios, args):
+def setting(args) -> str:
+    """The report's sentence on the machine, the software and the workload."""
     import jax
+    import numpy as np
+
+    held = ("the reference, disturbance and one gain set held once for the batch" if args.gains == "one"
+            else "gains per rollout, the reference and disturbance held once")
+    return (f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; "
+            f"Python {platform.python_version()}, jax {jax.__version__}, NumPy {np.__version__}. "
+            f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics, {held}.")
+
+
+def report_baseline(rows, ratios, args):
     import numpy as np
 
     lines = [
         f"# Throughput against {args.baseline}, {datetime.date.today()}",
         "",
-        f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; Python {platform.python_version()}, "
-        f"jax {jax.__version__}. Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics. "
-        f"This tree: {HERE.parent}; baseline: {args.baseline}. Load average at the end: {os.getloadavg()[0]:.2f}.",
+        f"{setting(args)} This tree: {HERE.parent}; baseline: {args.baseline}. Load average at the end: {os.getloadavg()[0]:.2f}.",
         "",
         table(rows),
         "",
@@ -303,11 +314,10 @@ def main(argv=None):
     sizes = [int(s) for s in args.sizes.split(",")]
     n_steps = int(round(args.horizon / DT))
     print(f"hover IAIBSMC, {args.scenario}, float32, dt = 1e-3 s, {n_steps} RK4 steps", flush=True)
-    rows = []
     if args.baseline:
-        rows, ratios = baseline_runs(sizes, n_steps, args)
-        report_baseline(rows, ratios, args)
+        report_baseline(*baseline_runs(sizes, n_steps, args), args)
         return
+    rows = []
     for n in sizes:
         rows.append(run_config("1 device", n, n_steps, 1, 1, args, "1"))
     if args.threads is None:
@@ -326,16 +336,10 @@ def main(argv=None):
             memory.append(r)
             print(f"  memory: N={n} {steps} steps: peak RSS {r['peak_rss_mib']:.0f} MiB, XLA {r['xla_bytes'] / 2**20:.1f} MiB", flush=True)
 
-    import jax
-
     report = [
         f"# Throughput, {datetime.date.today()}",
         "",
-        f"Machine: {platform.platform()}, {cpu_model()}, {os.cpu_count()} CPUs; "
-        f"Python {platform.python_version()}, jax {jax.__version__}, NumPy {__import__('numpy').__version__}. "
-        f"Workload: hover IAIBSMC, {args.scenario}, RK4, dt = 1e-3 s, float32, all metrics, "
-        f"{'the reference, disturbance and one gain set held once for the batch' if args.gains == 'one' else 'gains per rollout, the reference and disturbance held once'}. "
-        f"Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
+        f"{setting(args)} Load average at the end: {os.getloadavg()[0]:.2f} (the machine is shared: wall figures vary).",
         "",
         table(rows),
     ]

@@ -29,15 +29,12 @@ import numpy as np  # noqa: E402
 import numpy_rollout as nr  # noqa: E402
 from quadjax.config import gains_to_table, load_preset  # noqa: E402
 
-G0 = gains_to_table(load_preset("IAIBSMC", "hover"))
 dtype = jnp.float32
-col = lambda v: jnp.broadcast_to(jnp.asarray(v, dtype), (6,)).reshape(6, 1)
-G = {n: col(G0[n]) for n in nr.GAIN_NAMES}
-G["k_total"] = G["k"] + G["c_next"]; G["one_plus_lambda"] = 1.0 + G["lambda_i"]
-inv_delta = 1.0 / float(G0["delta"])
-target = jnp.asarray([1.0, 0.0, 0.0], dtype).reshape(3, 1)
-wn2, tzw = 200.0 ** 2, 2 * 0.9 * 200.0
-a = nr.COUPLING; b_inv = [1.0 / v for v in nr.INPUT_GAIN]
+# The gains, set point, filter and plant constants as BatchHover derives them, in float32.
+REFERENCE = nr.BatchHover(gains_to_table(load_preset("IAIBSMC", "hover")), dtype=np.float32)
+G, inv_delta, target = REFERENCE.G, REFERENCE.inv_delta, REFERENCE.target
+wn2, two_zeta_wn, a, b_inv = REFERENCE.wn2, REFERENCE.two_zeta_wn, REFERENCE.a, REFERENCE.b_inv
+D = jnp.asarray(nr.constant_disturbance()(0.0), dtype).reshape(6, 1)  # hover_d1, held constant
 
 
 def law(rows, z, zdot, e_i, e_next, d_hat, accel_ref):
@@ -59,7 +56,7 @@ def control(X):
     theta_d = jnp.arcsin(jnp.clip(-ux / jnp.cos(phi_d), -1.0, 1.0))
     commanded = jnp.stack([phi_d, theta_d])
     f_ang, f_rate = X[36:38], X[38:40]
-    f_acc = wn2 * (commanded - f_ang) - tzw * f_rate
+    f_acc = wn2 * (commanded - f_ang) - two_zeta_wn * f_rate
     za = q[3:] - jnp.concatenate([f_ang, jnp.zeros_like(q[5:6])])
     zda = qd[3:] - jnp.concatenate([f_rate, jnp.zeros_like(q[5:6])])
     acc_ref = jnp.concatenate([f_acc, jnp.zeros_like(q[5:6])])
@@ -86,14 +83,13 @@ def derivative(X, D, s0):
     return jnp.concatenate([qd, acc, z, s, dd, dj, X[38:40], f_acc])
 
 
-D = jnp.asarray([5.0, 5.0, 5.0, 3.0, 4.0, 5.0], dtype).reshape(6, 1)
-
-
 def run(X0, s0, n_steps, h):
     def step(carry, _):
         X, sq = carry
-        k1 = derivative(X, D, s0); k2 = derivative(X + (0.5 * h) * k1, D, s0)
-        k3 = derivative(X + (0.5 * h) * k2, D, s0); k4 = derivative(X + h * k3, D, s0)
+        k1 = derivative(X, D, s0)
+        k2 = derivative(X + (0.5 * h) * k1, D, s0)
+        k3 = derivative(X + (0.5 * h) * k2, D, s0)
+        k4 = derivative(X + h * k3, D, s0)
         X = X + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
         return (X, sq + (X[0:3] - target) ** 2), None
     (X, sq), _ = jax.lax.scan(step, (X0, jnp.zeros((3, X0.shape[1]), dtype)), None, length=n_steps)
@@ -119,7 +115,7 @@ def main():
         start = time.process_time()
         out = jax.block_until_ready(f(X0, s0, steps, h))
         cpu.append(time.process_time() - start)
-    reference = nr.BatchHover(G0, dtype=np.float32).run(4, steps, 1e-3, nr.constant_disturbance())[1][:, 0]
+    reference = REFERENCE.run(4, steps, 1e-3, nr.constant_disturbance())[1][:, 0]
     print(json.dumps(dict(n=n, steps=steps, cpu_ns_per_rollout_step=min(cpu) / (n * steps) * 1e9, first_call_s=first,
                           mse=np.asarray(out[1])[:, 0].tolist(), numpy_mse=reference.tolist())))
 
